@@ -76,6 +76,9 @@ class Control:
     fov_deg: float
     obstacle_step_m: float = 0.05  # Table 2's "scaler": step of the avoidance waypoint search
     u_max: float = 0.0  # optional saturation of |u| (0 = none, as in the paper)
+    # eq. 9 profile: "literal" as printed, or "shifted" to vanish at r_d (see cloud_service/control.py)
+    collision_profile: str = "literal"
+    obstacle_repulsion: bool = True  # our eq. 8-9 safety term against obstacle surfaces (control.py)
 
 
 @dataclass(frozen=True)
@@ -175,7 +178,7 @@ class Scenario:
         return list(range(1, self.n_uavs + 1))
 
     def with_seed(self, seed: int | None) -> Scenario:
-        return self if seed is None else dataclasses.replace(self, seed=int(seed))
+        return self if seed is None else dataclasses.replace(self, seed=int(seed), source_text="")
 
     def with_steps(self, steps: int | None) -> Scenario:
         """A shortened copy (for tests and quick runs): ``steps`` steps of the same dt."""
@@ -183,7 +186,7 @@ class Scenario:
             return self
         if steps <= 0:
             raise ScenarioError(f"steps: must be > 0 (got {steps})")
-        return dataclasses.replace(self, duration_s=steps * self.dt)
+        return dataclasses.replace(self, duration_s=steps * self.dt, source_text="")
 
     def with_overrides(self, **sections: dict[str, Any]) -> Scenario:
         """A copy with some fields of some sections replaced, validated again."""
@@ -269,6 +272,10 @@ def to_dict(scenario: Scenario) -> dict[str, Any]:
     out = dataclasses.asdict(scenario)
     out.pop("source_text", None)
     out["obstacles"] = [dataclasses.asdict(o) for o in scenario.obstacles]
+    if scenario.start.kind == "explicit":
+        out["start"] = {"kind": "explicit", "positions": out["start"]["positions"]}
+    else:
+        out["start"].pop("positions")
     if math.isinf(scenario.flock.start_s):
         out["flock"]["start_s"] = "never"
     return _lists(out)
@@ -457,6 +464,8 @@ def _build(r: _Reader) -> Scenario:
         fov_deg=rc.number("fov_deg", gt=0, le=180),
         obstacle_step_m=rc.number("obstacle_step_m", 0.05, gt=0),
         u_max=rc.number("u_max", 0.0, ge=0),
+        collision_profile=rc.string("collision_profile", "literal", choices=("literal", "shifted")),
+        obstacle_repulsion=rc.boolean("obstacle_repulsion", True),
     )
     rc.done()
     if control.r_d <= control.r_s:

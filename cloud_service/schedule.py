@@ -1,0 +1,51 @@
+"""Reference schedules: at which steps the cloud sends a UAV its control reference.
+
+- ``paper``: every step for the first ``continuous_steps`` steps (the learning phase), then every
+  ``period``-th step (the paper, Sec. II.A: 50 continuous steps, then every 5).
+- ``periodic``: every ``period``-th step from step 0.
+- ``event``: send-on-delta: a UAV gets a reference when its ``u`` differs from the last one sent to
+  it by more than ``threshold`` (Euclidean norm), or after ``max_silence`` steps as a heartbeat;
+  the first step always sends.
+
+`ReferenceSchedule.select` is the only stateful part (the event schedule remembers what it sent);
+the cloud calls it once per step, in step order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.scenario import Schedule
+
+
+def is_fixed_send_step(schedule: Schedule, step: int) -> bool:
+    """For ``paper`` and ``periodic``: whether ``step`` carries a reference for every UAV."""
+    if schedule.kind == "paper":
+        if step < schedule.continuous_steps:
+            return True
+        return (step - schedule.continuous_steps) % schedule.period == 0
+    if schedule.kind == "periodic":
+        return step % schedule.period == 0
+    raise ValueError(f"schedule {schedule.kind!r} has no fixed send steps")
+
+
+class ReferenceSchedule:
+    """Decides, step by step, which UAVs are sent a reference."""
+
+    def __init__(self, schedule: Schedule, n_uavs: int):
+        self.schedule = schedule
+        self.n = n_uavs
+        self._last_u = np.full((n_uavs, 3), np.nan)
+        self._last_step = np.full(n_uavs, -(10**9), dtype=np.int64)
+
+    def select(self, step: int, u: np.ndarray) -> np.ndarray:
+        """Boolean mask (n,) of the UAVs that get ``u[i]`` sent at ``step``; records the sends."""
+        if self.schedule.kind in ("paper", "periodic"):
+            mask = np.full(self.n, is_fixed_send_step(self.schedule, step))
+        else:
+            delta = np.linalg.norm(u - self._last_u, axis=1)
+            stale = (step - self._last_step) >= self.schedule.max_silence
+            mask = ~(delta <= self.schedule.threshold) | stale  # NaN (never sent) -> send
+        self._last_u[mask] = u[mask]
+        self._last_step[mask] = step
+        return mask

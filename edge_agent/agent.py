@@ -1,0 +1,72 @@
+"""The edge agent's core: one UAV's SNN (eq. 1-3) and its own plant (eq. 4-5), stepped explicitly.
+
+The edge flies on the SNN's output ``u_hat``. Modes, decided from how long the cloud has been
+silent (no reference):
+
+- ``track``: references arrive as the schedule promises (silence <= the schedule's gap);
+- ``hold``: the cloud is silent; the UAV keeps flying on its SNN, which runs on its own dynamics;
+- ``failsafe``: silent for longer than ``failsafe.silence_s``: like an autopilot's link-loss
+  failsafe the UAV stops following the SNN and brakes to a hover, ``u = -kv_hold * v``.
+
+A reference ends ``hold``/``failsafe`` at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.dynamics import integrate
+from common.scenario import Scenario
+from edge_agent.snn import SpikeCodingNetwork
+
+MODES = ("track", "hold", "failsafe")
+
+
+@dataclass(frozen=True)
+class EdgeStep:
+    u_hat: np.ndarray  # the SNN output this step
+    u_applied: np.ndarray  # what the plant flew on (u_hat, or the failsafe brake)
+    spikes: int
+    fired: np.ndarray
+    mode: str
+
+
+def snn_seed(scenario: Scenario, uav_id: int) -> list[int]:
+    """The SNN's seed: a function of the scenario seed and the UAV id only (same in sim and fleet)."""
+    return [scenario.seed, 3, uav_id]
+
+
+class EdgeCore:
+    """One UAV: SNN + double integrator + link-loss modes."""
+
+    def __init__(self, scenario: Scenario, uav_id: int, p0: np.ndarray, v0: np.ndarray | None = None):
+        self.scenario = scenario
+        self.uav_id = uav_id
+        self.dt = scenario.dt
+        self.snn = SpikeCodingNetwork(scenario.snn, scenario.dt, n_out=3, seed=snn_seed(scenario, uav_id))
+        self.p = np.array(p0, dtype=float)
+        self.v = np.zeros(3) if v0 is None else np.array(v0, dtype=float)
+        sched = scenario.schedule
+        self.track_gap = sched.max_silence if sched.kind == "event" else sched.period
+        self.failsafe_after = max(1, int(round(scenario.failsafe.silence_s / scenario.dt)))
+        self.silent_steps = 0
+        self.mode = "track"
+
+    def step(self, u_ref: np.ndarray | None) -> EdgeStep:
+        """One step: feed the reference (or nothing) to the SNN, fly the plant on its output."""
+        if u_ref is None:
+            self.silent_steps += 1
+        else:
+            self.silent_steps = 0
+        u_hat = self.snn.step(u_ref)
+        if self.silent_steps > self.failsafe_after:
+            self.mode = "failsafe"
+            u_applied = -self.scenario.failsafe.kv_hold * self.v
+        else:
+            self.mode = "track" if self.silent_steps <= self.track_gap else "hold"
+            u_applied = u_hat
+        self.p, self.v = integrate(self.p, self.v, u_applied, self.dt)
+        return EdgeStep(u_hat=u_hat, u_applied=u_applied, spikes=self.snn.spikes_last_step,
+                        fired=self.snn.fired_last_step, mode=self.mode)
