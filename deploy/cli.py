@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -106,6 +107,38 @@ def print_summary(report: dict, title: str) -> None:
     )
 
 
+def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, quiet: bool,
+               run_dir: Path | None = None) -> dict:
+    """Build ``report.json`` from a sim or fleet result, write the run folder, print the summary."""
+    from deploy.runs import build_report, new_run_dir, write_run
+    from deploy.sim import baseline_sizes
+
+    t_rep = time.perf_counter()
+    ref_b, state_b = baseline_sizes(sc)
+    c = result.counters
+    report = build_report(sc, result.record, mode=mode, wall_s=wall, neurons=result.neurons,
+                          weight_updates=result.weight_updates, snn_ops=result.snn_ops,
+                          ann_ops_per_step=result.ann_ops_per_step, ref_msgs=c.ref_msgs, ref_bytes=c.ref_bytes,
+                          state_msgs=c.state_msgs, state_bytes=c.state_bytes, baseline_ref_bytes=ref_b,
+                          baseline_state_bytes=state_b, extra={"timings": dict(result.timings)})
+    run_dir = run_dir or new_run_dir(out, sc, mode)
+    report["timings"]["report_s"] = time.perf_counter() - t_rep
+    path = write_run(run_dir, sc, result.record, result.raster, report)
+    if not quiet:
+        print_summary(report, f"{sc.name}: {mode}, seed {sc.seed}, {sc.steps} steps")
+    console.print(f"run folder: {run_dir}  (report: {path})")
+    return report
+
+
+def _progress(label: str):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn(f"[bold]{label}[/] {{task.description}}"), BarColumn(),
+               TextColumn("{task.completed}/{task.total} steps"), TimeElapsedColumn(),
+               TextColumn("{task.fields[info]}"))
+    return Progress(*columns, console=console, transient=True)
+
+
 @app.command()
 def sim(
     scenario: ScenarioName = None,
@@ -117,35 +150,133 @@ def sim(
 ) -> None:
     """Run cloud and edge cores in one process (the reference run) and write report.json."""
     sc = load_scenario(scenario, scenario_file, seed, steps)
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from deploy.runs import build_report, new_run_dir, write_run
-    from deploy.sim import baseline_sizes, run_sim
+    from deploy.sim import run_sim
 
     t0 = time.perf_counter()
     if quiet:
         result = run_sim(sc)
     else:
-        columns = (TextColumn("[bold]sim[/] {task.description}"), BarColumn(),
-                   TextColumn("{task.completed}/{task.total} steps"), TimeElapsedColumn())
-        with Progress(*columns, console=console, transient=True) as progress:
-            task = progress.add_task(sc.name, total=sc.steps)
+        with _progress("sim") as progress:
+            task = progress.add_task(sc.name, total=sc.steps, info="")
             result = run_sim(sc, on_batch=lambda done, rec: progress.update(task, completed=done))
-    wall = time.perf_counter() - t0
-    t_rep = time.perf_counter()
-    ref_b, state_b = baseline_sizes(sc)
-    c = result.counters
-    report = build_report(sc, result.record, mode="sim", wall_s=wall, neurons=result.neurons,
-                          weight_updates=result.weight_updates, snn_ops=result.snn_ops,
-                          ann_ops_per_step=result.ann_ops_per_step, ref_msgs=c.ref_msgs, ref_bytes=c.ref_bytes,
-                          state_msgs=c.state_msgs, state_bytes=c.state_bytes, baseline_ref_bytes=ref_b,
-                          baseline_state_bytes=state_b, extra={"timings": result.timings})
-    run_dir = new_run_dir(out, sc, "sim")
-    report["timings"]["report_s"] = time.perf_counter() - t_rep
-    path = write_run(run_dir, sc, result.record, result.raster, report)
-    if not quiet:
-        print_summary(report, f"{sc.name}: in-process sim, seed {sc.seed}, {sc.steps} steps")
-    console.print(f"run folder: {run_dir}  (report: {path})")
+    finish_run(sc, result, "sim", time.perf_counter() - t0, out, quiet)
+
+
+fleet_app = typer.Typer(help="Launch and inspect a fleet of separate services over Zenoh.", no_args_is_help=True)
+app.add_typer(fleet_app, name="fleet")
+Connect = Annotated[str | None, typer.Option("--connect", "-c", help="Router endpoint, e.g. tcp/127.0.0.1:7447.")]
+Fleet = Annotated[str, typer.Option("--fleet", help="Fleet name: key expressions live under neurotwin/<fleet>/.")]
+
+
+@fleet_app.command("up")
+def fleet_up(
+    scenario: ScenarioName = None,
+    scenario_file: ScenarioFile = None,
+    seed: Seed = None,
+    steps: Steps = None,
+    out: Out = None,
+    connect: Connect = None,
+    fleet: Fleet = "default",
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No live progress or table.")] = False,
+    log_level: Annotated[str, typer.Option(help="Log level of the service processes.")] = "WARNING",
+) -> None:
+    """Start a router (unless --connect), the cloud and one edge process per UAV; run in lockstep.
+
+    Writes report.json (mode "fleet"), the flight record and every process's log into the run folder.
+    """
+    sc = load_scenario(scenario, scenario_file, seed, steps)
+    from deploy.fleet import FleetError, run_fleet
+    from deploy.runs import new_run_dir
+
+    try:
+        protocol_fleet_ok(fleet)
+    except ValueError as exc:
+        fail(str(exc))
+    run_dir = new_run_dir(out, sc, "fleet")
+    t0 = time.perf_counter()
+    try:
+        if quiet:
+            result = run_fleet(sc, run_dir, connect=connect, fleet=fleet, log_level=log_level)
+        else:
+            with _progress("fleet") as progress:
+                task = progress.add_task(sc.name, total=sc.steps, info="starting services")
+
+                def update(done: int, rec) -> None:
+                    spikes = rec.record.spikes[:done].sum(axis=0)
+                    util = 100 * spikes.sum() / (sc.snn.neurons * sc.n_uavs * max(done, 1))
+                    msgs = int(rec.counters.ref_msgs.sum() + rec.counters.state_msgs.sum())
+                    dev = float(np.nanmax(np.linalg.norm(rec.record.edge_p[:done + 1] - rec.record.twin_p[:done + 1],
+                                                         axis=2)))
+                    progress.update(task, completed=done,
+                                    info=f"spikes {int(spikes.sum())}  util {util:.2f} %  msgs {msgs}  dev {dev:.3f} m")
+
+                result = run_fleet(sc, run_dir, connect=connect, fleet=fleet, on_batch=update, log_level=log_level)
+    except FleetError as exc:
+        fail(f"{exc}\n(logs in {run_dir / 'logs'})", code=1)
+    except KeyboardInterrupt:
+        fail("interrupted; every process was stopped", code=130)
+    finish_run(sc, result, "fleet", time.perf_counter() - t0, out, quiet, run_dir=run_dir)
+
+
+def protocol_fleet_ok(fleet: str) -> None:
+    from common.protocol import validate_fleet
+
+    validate_fleet(fleet)
+
+
+@app.command()
+def router(
+    listen: Annotated[list[str] | None, typer.Option("--listen", "-l", help="Listen endpoint (repeatable).")] = None,
+    connect: Annotated[list[str] | None, typer.Option("--connect", help="Peer router (repeatable).")] = None,
+) -> None:
+    """Run a Zenoh router (a Zenoh session in router mode); the official zenohd works as a drop-in."""
+    from deploy.router import run_router
+
+    endpoints = listen or ["tcp/127.0.0.1:7447"]
+    console.print(f"router listening on {', '.join(endpoints)} (Ctrl-C to stop)")
+    run_router(endpoints, connect=connect or [])
+
+
+@app.command()
+def cloud(
+    connect: Annotated[str, typer.Option("--connect", "-c", help="Router endpoint.")] = "tcp/127.0.0.1:7447",
+    scenario: ScenarioName = None,
+    scenario_file: ScenarioFile = None,
+    seed: Seed = None,
+    fleet: Fleet = "default",
+) -> None:
+    """Run the cloud service: virtual twin, CVT and control law; publishes uav/<id>/ref."""
+    import logging
+
+    from deploy.process import serve_cloud
+
+    sc = load_scenario(scenario, scenario_file, seed)
+    logging.basicConfig(level="INFO")
+    raise typer.Exit(serve_cloud(sc, [connect], fleet))
+
+
+@app.command()
+def edge(
+    uav: Annotated[int, typer.Option("--uav", "-u", min=1, help="UAV id (1-based).")],
+    connect: Annotated[str, typer.Option("--connect", "-c", help="Router endpoint.")] = "tcp/127.0.0.1:7447",
+    scenario: ScenarioName = None,
+    scenario_file: ScenarioFile = None,
+    fleet: Fleet = "default",
+) -> None:
+    """Run one edge agent: its SNN and plant; gets the scenario from the cloud unless given one."""
+    import logging
+
+    from deploy.process import serve_edge
+
+    sc = load_scenario(scenario, scenario_file, None) if (scenario or scenario_file) else None
+    if sc is not None and uav > sc.n_uavs:
+        fail(f"--uav {uav}: scenario {sc.name} has UAVs 1..{sc.n_uavs}")
+    logging.basicConfig(level="INFO")
+    try:
+        code = serve_edge(uav, [connect], fleet, sc)
+    except ScenarioError as exc:
+        fail(str(exc))
+    raise typer.Exit(code)
 
 
 def main() -> None:  # pragma: no cover - console-script entry

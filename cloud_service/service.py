@@ -1,0 +1,144 @@
+"""The cloud service: the fleet's `CloudCore` (virtual twin, CVT, control law) behind a transport.
+
+Publishes each UAV's reference on ``uav/<id>/ref``, subscribes to ``uav/*/state``, holds the
+liveliness token ``cloud/alive`` and answers the ``scenario`` queryable (so an edge on another
+host needs only the router address and its id). Every payload is validated; an invalid one is
+counted and logged, never raised inside a callback.
+
+Lockstep, per tick ``(seq, step0, n, need_states)``: wait until it holds the edge telemetry the
+tick names (an edge that is gone is not waited for), re-anchor the twins to it (twin sync), step
+the batch, publish the references, then the batch manifest (for the edges) and the cloud record
+(for the recorder).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+
+import numpy as np
+
+from cloud_service.core import CloudCore
+from common import harness, protocol
+from common.protocol import DecodeStats, Reference, StateBatch
+from common.scenario import Scenario, dumps
+from common.transport import Transport
+
+log = logging.getLogger("neurotwin.cloud")
+
+WAIT_S = 10.0  # longest wait for telemetry a tick names (then the twin runs on without it)
+
+
+class CloudService:
+    """The cloud on the wire. Construct, then `run_lockstep` (blocks)."""
+
+    def __init__(self, transport: Transport, scenario: Scenario, fleet: str = "default", sender: str = "cloud"):
+        self.t = transport
+        self.scenario = scenario
+        self.fleet = fleet
+        self.sender = sender
+        self.core = CloudCore(scenario)
+        self.stats = DecodeStats()
+        self._cond = threading.Condition()
+        self._states: dict[int, dict[int, StateBatch]] = {}  # uav -> seq -> batch (recent only)
+        self._alive: set[int] = set()
+        self._ticks: queue.Queue[protocol.Tick] = queue.Queue()
+        self._scenario_bytes = dumps(scenario).encode("utf-8")
+        self._subs = [
+            transport.subscribe(protocol.states_wildcard(fleet), self._on_state),
+            transport.subscribe(protocol.tick_key(fleet), self._on_tick),
+            transport.watch_liveliness(protocol.uav_alive_wildcard(fleet), self._on_edge),
+            transport.declare_queryable(protocol.scenario_key(fleet), lambda key: self._scenario_bytes),
+        ]
+        self._token = transport.declare_token(protocol.cloud_alive_key(fleet))
+
+    # ------------------------------------------------------------------ callbacks (tiny)
+
+    def _on_state(self, key: str, payload: bytes) -> None:
+        uav = protocol.uav_id_from_key(key)
+        batch = self.stats.decode(protocol.decode_state, payload, uav=uav)
+        if batch is None or batch.uav > self.scenario.n_uavs:
+            if batch is not None:
+                self.stats.reject(protocol.ProtocolError(f"no UAV {batch.uav} in the scenario", "uav"))
+            log.warning("rejected state on %s: %s", key, self.stats.last_error)
+            return
+        with self._cond:
+            per_uav = self._states.setdefault(batch.uav, {})
+            per_uav[batch.seq] = batch
+            for old in [s for s in per_uav if s < batch.seq - 16]:
+                del per_uav[old]
+            self._cond.notify_all()
+
+    def _on_tick(self, key: str, payload: bytes) -> None:
+        tick = self.stats.decode(protocol.decode_tick, payload)
+        if tick is not None:
+            self._ticks.put(tick)
+
+    def _on_edge(self, key: str, alive: bool) -> None:
+        uav = protocol.uav_id_from_key(key)
+        if uav is None:
+            return
+        with self._cond:
+            (self._alive.add if alive else self._alive.discard)(uav)
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------------ stepping
+
+    def _have(self, uav: int, seq: int) -> bool:
+        return seq < 0 or seq in self._states.get(uav, {}) or uav not in self._alive
+
+    def step_batch(self, tick: protocol.Tick) -> None:
+        sc, core = self.scenario, self.core
+        deadline = time.monotonic() + WAIT_S
+        with self._cond:
+            while not all(self._have(u, s) for u, s in tick.need_states.items()):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    log.warning("tick %d: telemetry missing, twins run on", tick.seq)
+                    break
+                self._cond.wait(min(left, 0.5))
+            reports = {u: self._states.get(u, {}).get(s) for u, s in tick.need_states.items()}
+        if sc.twin.sync:
+            for uav, batch in reports.items():
+                if batch is not None:
+                    core.twin.reanchor(uav - 1, batch.p[-1], batch.v[-1])
+        n, N = tick.n, sc.n_uavs
+        u = np.empty((n, N, 3))
+        targets = np.empty((n, N, 3))
+        twin_p = np.empty((n + 1, N, 3))
+        twin_v = np.empty((n + 1, N, 3))
+        sent = np.zeros((n, N), dtype=bool)
+        twin_p[0], twin_v[0] = core.twin.p, core.twin.v
+        ref_steps: dict[int, list[int]] = {}
+        for j in range(n):
+            k = tick.step0 + j
+            cs = core.step(k)
+            u[j], targets[j], sent[j] = cs.u, cs.targets, cs.send
+            twin_p[j + 1], twin_v[j + 1] = core.twin.p, core.twin.v
+            for i in np.flatnonzero(cs.send):
+                ref = Reference(uav=int(i) + 1, step=k, seq=core.take_ref_seq(int(i)), u=cs.u[i], sender=self.sender)
+                self.t.put(protocol.ref_key(self.fleet, int(i) + 1), ref.encode())
+                ref_steps.setdefault(int(i) + 1, []).append(k)
+        self.t.put(harness.manifest_key(self.fleet),
+                   harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=n, ref_steps=ref_steps).encode())
+        self.t.put(harness.cloud_record_key(self.fleet),
+                   harness.CloudRecord(tick_seq=tick.seq, step0=tick.step0, n=n, uavs=N, u=u, targets=targets,
+                                       twin_p=twin_p, twin_v=twin_v, sent=sent).encode())
+
+    def run_lockstep(self, stop: threading.Event) -> None:
+        """Follow the clock until a stop tick or ``stop``."""
+        while not stop.is_set():
+            try:
+                tick = self._ticks.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if tick.stop:
+                return
+            self.step_batch(tick)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._token.undeclare()

@@ -1,0 +1,183 @@
+"""Lockstep harness messages (key expressions under ``sim/**``; not control-link traffic).
+
+- `CloudManifest` (``sim/cloud/batch``): after a tick the cloud says which steps of the batch carry
+  a reference for which UAV, so an edge knows exactly which references it must hold before it
+  steps (arrival order between publishers is not guaranteed, see DESIGN.md).
+- `CloudRecord` (``sim/cloud/record``): the cloud's per-step ``u``, targets, twin states and send
+  mask for the batch, for the fleet's recorder (the twin side of the flight record).
+- `EdgeSummary` (``sim/edge/<id>/summary``): an edge's totals at the end of a run (spikes, ops,
+  weight updates, rejections) and its spike raster.
+
+Validation reuses the wire protocol's decoders: invalid payloads raise `ProtocolError`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from common.protocol import (
+    MAX_UAV,
+    SCHEMA_VERSION,
+    ProtocolError,
+    _bin,
+    _int,
+    _Message,
+    _pack,
+    _set,
+    _unpack,
+)
+
+_F8 = np.dtype("<f8")
+_I4 = np.dtype("<i4")
+_U1 = np.dtype("u1")
+MAX_STEPS_PER_BATCH = 10_000
+
+
+def manifest_key(fleet: str) -> str:
+    from common.protocol import sim_key
+
+    return sim_key(fleet, "cloud", "batch")
+
+
+def cloud_record_key(fleet: str) -> str:
+    from common.protocol import sim_key
+
+    return sim_key(fleet, "cloud", "record")
+
+
+def edge_summary_key(fleet: str, uav: int | str) -> str:
+    from common.protocol import sim_key
+
+    return sim_key(fleet, "edge", str(uav), "summary")
+
+
+def _ref_steps(x: Any) -> Mapping[int, tuple[int, ...]]:
+    if not isinstance(x, Mapping):
+        raise ProtocolError("must be a map uav -> [steps]", "ref_steps")
+    out: dict[int, tuple[int, ...]] = {}
+    for k, steps in x.items():
+        uav = _int("ref_steps.key", k, 1, MAX_UAV)
+        if not isinstance(steps, list | tuple):
+            raise ProtocolError("must be a list of steps", f"ref_steps[{uav}]")
+        out[uav] = tuple(_int(f"ref_steps[{uav}]", s, 0) for s in steps)
+    return MappingProxyType(out)
+
+
+@dataclass(frozen=True, eq=False)
+class CloudManifest(_Message):
+    """Which steps of tick ``tick_seq``'s batch carry a reference for which UAV."""
+
+    tick_seq: int
+    step0: int
+    n: int
+    ref_steps: Mapping[int, tuple[int, ...]]
+
+    def __post_init__(self) -> None:
+        _set(self, "tick_seq", _int("tick_seq", self.tick_seq, 0))
+        _set(self, "step0", _int("step0", self.step0, 0))
+        _set(self, "n", _int("n", self.n, 0, MAX_STEPS_PER_BATCH))
+        _set(self, "ref_steps", _ref_steps(self.ref_steps))
+
+    def encode(self) -> bytes:
+        return _pack({"v": SCHEMA_VERSION, "k": "manifest", "tick_seq": self.tick_seq, "step0": self.step0,
+                      "n": self.n, "ref_steps": {k: list(v) for k, v in self.ref_steps.items()}})
+
+
+def decode_manifest(payload: bytes) -> CloudManifest:
+    m = _unpack(payload, "manifest", ("tick_seq", "step0", "n", "ref_steps"))
+    return CloudManifest(tick_seq=m["tick_seq"], step0=m["step0"], n=m["n"], ref_steps=m["ref_steps"])
+
+
+@dataclass(frozen=True, eq=False)
+class CloudRecord(_Message):
+    """The cloud's side of the flight record for one batch of ``n`` steps and ``uavs`` UAVs.
+    ``twin_p``/``twin_v`` (n+1, uavs, 3): row 0 after re-anchoring at ``step0``, row j after step
+    ``step0 + j - 1``; ``u``, ``targets`` (n, uavs, 3); ``sent`` (n, uavs) bool."""
+
+    tick_seq: int
+    step0: int
+    n: int
+    uavs: int
+    u: np.ndarray
+    targets: np.ndarray
+    twin_p: np.ndarray
+    twin_v: np.ndarray
+    sent: np.ndarray
+
+    def encode(self) -> bytes:
+        return _pack({
+            "v": SCHEMA_VERSION, "k": "cloud_record", "tick_seq": self.tick_seq, "step0": self.step0, "n": self.n,
+            "uavs": self.uavs, "u": np.ascontiguousarray(self.u, _F8).tobytes(),
+            "targets": np.ascontiguousarray(self.targets, _F8).tobytes(),
+            "twin_p": np.ascontiguousarray(self.twin_p, _F8).tobytes(),
+            "twin_v": np.ascontiguousarray(self.twin_v, _F8).tobytes(),
+            "sent": np.ascontiguousarray(self.sent, _U1).tobytes(),
+        })
+
+
+def decode_cloud_record(payload: bytes) -> CloudRecord:
+    m = _unpack(payload, "cloud_record", ("tick_seq", "step0", "n", "uavs", "u", "targets", "twin_p", "twin_v",
+                                          "sent"))
+    n = _int("n", m["n"], 0, MAX_STEPS_PER_BATCH)
+    uavs = _int("uavs", m["uavs"], 1, MAX_UAV)
+    return CloudRecord(
+        tick_seq=_int("tick_seq", m["tick_seq"], 0), step0=_int("step0", m["step0"], 0), n=n, uavs=uavs,
+        u=_bin("u", m["u"], _F8, n * uavs * 3).reshape(n, uavs, 3),
+        targets=_bin("targets", m["targets"], _F8, n * uavs * 3).reshape(n, uavs, 3),
+        twin_p=_bin("twin_p", m["twin_p"], _F8, (n + 1) * uavs * 3).reshape(n + 1, uavs, 3),
+        twin_v=_bin("twin_v", m["twin_v"], _F8, (n + 1) * uavs * 3).reshape(n + 1, uavs, 3),
+        sent=_bin("sent", m["sent"], _U1, n * uavs).reshape(n, uavs).astype(bool),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class EdgeSummary(_Message):
+    """An edge's totals at the end of a run, and its raster (step and neuron index of every spike)."""
+
+    uav: int
+    neurons: int
+    spikes: int
+    weight_updates: int
+    snn_ops: int
+    ann_ops_per_step: int
+    rejected: int
+    raster_steps: np.ndarray
+    raster_neurons: np.ndarray
+    stats: Mapping[str, int]
+
+    def encode(self) -> bytes:
+        return _pack({
+            "v": SCHEMA_VERSION, "k": "edge_summary", "uav": self.uav, "neurons": self.neurons, "spikes": self.spikes,
+            "weight_updates": self.weight_updates, "snn_ops": self.snn_ops,
+            "ann_ops_per_step": self.ann_ops_per_step, "rejected": self.rejected,
+            "raster_steps": np.ascontiguousarray(self.raster_steps, _I4).tobytes(),
+            "raster_neurons": np.ascontiguousarray(self.raster_neurons, _I4).tobytes(),
+            "stats": {str(k): int(v) for k, v in self.stats.items()},
+        })
+
+
+def decode_edge_summary(payload: bytes) -> EdgeSummary:
+    m = _unpack(payload, "edge_summary", ("uav", "neurons", "spikes", "weight_updates", "snn_ops",
+                                          "ann_ops_per_step", "rejected", "raster_steps", "raster_neurons",
+                                          "stats"))
+    for f in ("raster_steps", "raster_neurons"):
+        if not isinstance(m[f], bytes) or len(m[f]) % 4:
+            raise ProtocolError("must be int32 bin", f)
+    count = len(m["raster_steps"]) // 4
+    stats = m["stats"]
+    if not isinstance(stats, Mapping):
+        raise ProtocolError("must be a map", "stats")
+    return EdgeSummary(
+        uav=_int("uav", m["uav"], 1, MAX_UAV), neurons=_int("neurons", m["neurons"], 1),
+        spikes=_int("spikes", m["spikes"], 0), weight_updates=_int("weight_updates", m["weight_updates"], 0),
+        snn_ops=_int("snn_ops", m["snn_ops"], 0), ann_ops_per_step=_int("ann_ops_per_step", m["ann_ops_per_step"], 0),
+        rejected=_int("rejected", m["rejected"], 0),
+        raster_steps=_bin("raster_steps", m["raster_steps"], _I4, count),
+        raster_neurons=_bin("raster_neurons", m["raster_neurons"], _I4, count),
+        stats={str(k): _int(f"stats.{k}", v, 0) for k, v in stats.items()},
+    )
