@@ -76,8 +76,8 @@ class Control:
     fov_deg: float
     obstacle_step_m: float = 0.05  # Table 2's "scaler": step of the avoidance waypoint search
     u_max: float = 0.0  # optional saturation of |u| (0 = none, as in the paper)
-    # eq. 9 profile: "literal" as printed, or "shifted" to vanish at r_d (see cloud_service/control.py)
-    collision_profile: str = "literal"
+    # eq. 9 profile: "shifted" (default) vanishes at r_d; "literal" as printed (cloud_service/control.py)
+    collision_profile: str = "shifted"
     obstacle_repulsion: bool = True  # our eq. 8-9 safety term against obstacle surfaces (control.py)
 
 
@@ -464,7 +464,7 @@ def _build(r: _Reader) -> Scenario:
         fov_deg=rc.number("fov_deg", gt=0, le=180),
         obstacle_step_m=rc.number("obstacle_step_m", 0.05, gt=0),
         u_max=rc.number("u_max", 0.0, ge=0),
-        collision_profile=rc.string("collision_profile", "literal", choices=("literal", "shifted")),
+        collision_profile=rc.string("collision_profile", "shifted", choices=("literal", "shifted")),
         obstacle_repulsion=rc.boolean("obstacle_repulsion", True),
     )
     rc.done()

@@ -1,0 +1,108 @@
+"""Formation targets: the probabilistic generalized Lloyd CVT (Table 1) and the target assignment.
+
+`lloyd_cvt` follows Table 1 of the paper step by step, vectorised over generators:
+
+1. start from ``init`` or ``n`` uniform points in Q; counters ``j_i = 1``;
+2. draw ``S_num`` uniform samples ``y_r`` in Q (density rho uniform);
+3. each sample goes to its nearest generator (``scipy.spatial.cKDTree``), giving the sample
+   Voronoi sets ``W_i``; for every non-empty ``W_i`` with mean ``u_i``::
+
+       x_i <- ((a1 j_i + b1) / (j_i + 1)) x_i + ((a2 j_i + b2) / (j_i + 1)) u_i,   j_i <- j_i + 1
+
+   (empty ``W_i``: nothing changes);
+4. repeat ``params.iterations`` times (the stopping criterion is the iteration count).
+
+A plane region (``lo_z == hi_z``, a "hypersurface" in Table 1) is handled in 2D: samples and
+generators live in the (x, y) rectangle and z is fixed at the plane's height, which is exactly
+"project x_i onto Q". A box region is sampled in 3D.
+
+`assign_targets` gives each UAV one generator by the linear assignment that minimises the total
+Euclidean travel distance; with straight-line motion no two assigned paths cross (uncrossing two
+crossing segments strictly shortens the total, by the triangle inequality).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
+
+from common.scenario import Lloyd, Region
+
+
+def _region_arrays(region: Region) -> tuple[np.ndarray, np.ndarray, int]:
+    """(lo, hi, dims) of the sampling domain: 2 dims for a plane region, else 3."""
+    lo = np.asarray(region.lo, dtype=np.float64)
+    hi = np.asarray(region.hi, dtype=np.float64)
+    dims = 2 if region.is_plane else 3
+    return lo[:dims], hi[:dims], dims
+
+
+def sample_region(region: Region, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` uniform samples of Q (Table 1, step 2), as (count, 3) points (z fixed on a plane)."""
+    lo, hi, dims = _region_arrays(region)
+    out = np.empty((count, 3), dtype=np.float64)
+    out[:, :dims] = lo + (hi - lo) * rng.random((count, dims))
+    if dims == 2:
+        out[:, 2] = region.lo[2]
+    return out
+
+
+def lloyd_cvt(
+    region: Region,
+    n: int,
+    params: Lloyd,
+    rng: np.random.Generator,
+    init: np.ndarray | None = None,
+) -> np.ndarray:
+    """Probabilistic generalized Lloyd's method (Table 1): (n, 3) CVT generators of ``region``.
+
+    ``init`` (n, 3) optionally gives the initial generators (projected onto Q); otherwise they are
+    ``n`` uniform samples of Q drawn from ``rng``. Deterministic for a given ``rng`` state. Each
+    iteration is one k-d tree query plus ``np.bincount`` sums: no Python loop over generators.
+    """
+    if n < 1:
+        raise ValueError(f"lloyd_cvt: n must be >= 1 (got {n})")
+    lo, hi, dims = _region_arrays(region)
+    if init is None:
+        x = lo + (hi - lo) * rng.random((n, dims))
+    else:
+        init = np.asarray(init, dtype=np.float64)
+        if init.shape != (n, 3):
+            raise ValueError(f"lloyd_cvt: init must have shape ({n}, 3) (got {init.shape})")
+        x = np.clip(init[:, :dims], lo, hi)  # "project onto Q"
+    j = np.ones(n, dtype=np.float64)
+    a1, b1, a2, b2 = params.alpha1, params.beta1, params.alpha2, params.beta2
+    for _ in range(params.iterations):
+        y = lo + (hi - lo) * rng.random((params.samples, dims))
+        _, nearest = cKDTree(x).query(y)
+        counts = np.bincount(nearest, minlength=n).astype(np.float64)
+        sums = np.stack([np.bincount(nearest, weights=y[:, d], minlength=n) for d in range(dims)], axis=1)
+        hit = counts > 0
+        u = sums[hit] / counts[hit, None]
+        jh = j[hit]
+        x[hit] = ((a1 * jh + b1) / (jh + 1))[:, None] * x[hit] + ((a2 * jh + b2) / (jh + 1))[:, None] * u
+        j[hit] += 1.0
+    out = np.empty((n, 3), dtype=np.float64)
+    out[:, :dims] = x
+    if dims == 2:
+        out[:, 2] = region.lo[2]
+    return out
+
+
+def assign_targets(positions: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Targets reordered so row i is UAV i's target (eq. 7's c_v_i for UAV i).
+
+    Minimum total Euclidean distance assignment (``scipy.optimize.linear_sum_assignment``), hence
+    no two straight paths cross. Inputs are not modified; a new (n, 3) array is returned.
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    targets = np.asarray(targets, dtype=np.float64)
+    if positions.shape != targets.shape or positions.ndim != 2:
+        raise ValueError(f"assign_targets: shapes differ ({positions.shape} vs {targets.shape})")
+    cost = cdist(positions, targets)
+    rows, cols = linear_sum_assignment(cost)
+    out = np.empty_like(targets)
+    out[rows] = targets[cols]
+    return out
