@@ -1,0 +1,322 @@
+"""The edge's spike-coding network (eq. 1-3): a fast, exact, seeded core and a literal reference.
+
+The paper's network (Section II.A):
+
+    u_hat = D r,          r' = -lam r + s                                            (decoder)
+    J = 1/t int |u - u_hat|^2 + nu |r|_1 + mu |r|_2^2                                (1)
+    sigma' = -lam sigma - Omega_f s + Omega_s psi(r) + k D^T e,   e = u - u_hat      (2)
+    Omega_s' = eta psi(r) (D^T e)^T        (applied when |e| > error_threshold)      (3)
+    psi(r) = tanh(M^T r + theta),   T_i = (|D_i|^2 + nu + mu) / 2,   Omega_f = D^T D + mu I
+
+Discretisation (ours; the paper gives none). One call of `step` advances dt:
+
+1. Slow drive and leak. ``V <- a V + dt Omega_s psi(r)`` with ``a = exp(-lam dt)``, psi taken at the
+   r of the start of the step; then ``r <- a r`` (exact decay of the synaptic kernel between spikes).
+2. Error feedback, only at a step where a reference u arrived. The membrane is kept in spike-coding
+   form, ``V = D^T e - mu' r`` being the value the greedy optimum of eq. 1 needs. The feedback term
+   k D^T e of eq. 2 *relaxes* V toward that value with the exact per-step gain of a first-order lag,
+   ``V <- V + g (D^T e - mu' r - V)``, ``g = 1 - exp(-k dt)``. Why: the literal explicit-Euler step
+   adds k dt D^T e = 5 D^T e per step (k = 500, dt = 0.01), which re-adds the residual error every
+   step; the team measured that it limit-cycles or diverges. A gain g < 1 is stable
+   (`tests/test_snn.py::test_stable_long_run`).
+3. Eq. 3 learning at a reference step when |e| > error_threshold:
+   ``Omega_s += eta dt (D^T e) psi^T``. Every update is D^T times an n_out x P matrix and Omega_s
+   starts at 0, so we keep ``Omega_s = D^T W`` exactly with ``W += eta dt outer(e, psi)``.
+   With the paper's eta (1e-2, 1e-3) the learned drive stays small: between references the
+   network mostly holds its output, like a coder that holds the last u, plus its spike floor.
+4. Greedy spiking (Boerlin-style): while ``max_i (V_i - T_i) > 0`` the arg-max neuron fires one
+   spike, a Dirac delta: ``r_i += 1``, ``V -= Omega_f[:, i]`` (its fast-weight column), u_hat += D_i.
+   The membrane is re-checked after every spike, so each spike lowers the cost of eq. 1 and no
+   two neurons fire for the same error. At most ``max_spikes_per_step`` spikes per step (default
+   N; it binds only in the first steps, when u_hat rises from 0 to the first u, ~0.3 m/s^2 per
+   step at decoder_scale 0.002); neurons left above threshold keep firing on the next steps,
+   reference or not.
+   The authors' variant (every neuron above threshold fires at most once, r += dt per spike) was
+   measured to leave a dead zone ~50x one output step and a lagging, oscillating output.
+
+Units. r counts spikes (a spike adds 1, not dt), so D is the output change of one spike:
+``D = decoder_scale * N(0, 1)`` (the paper samples N(0, 1); the scale is our unit choice and sets
+the quantisation floor ~|D_i|/2 against the spike count ~ total variation of u / |D_i|). The
+paper's costs are per unit of r*dt (the authors' convention, a spike adds dt), so in our units
+``nu' = nu dt`` and ``mu' = mu dt^2`` (the greedy threshold that minimises eq. 1 for one spike).
+The paper's D ~ N(0, 1) with r += dt per spike is decoder_scale = dt here. With nu' = nu literally
+(``literal_costs=True``) the floor (nu + mu) / (2 |D_i|) swamps the signal and RMSE is 60-75x the
+hold coder's (benchmarks/snn_tracking.py --literal-costs). The residual error left after the
+greedy loop is ~|D_i|/2 + nu'/(2 |D_i|): the quantisation floor against the spike count; the
+scenario files choose decoder_scale on that trade-off.
+
+Cost follows activity (the fast core). r, M^T r and D r are kept as ``scale * base`` so a step's
+decay is one scalar multiply and a spike updates one entry / one row. Between materialisations V
+is kept as ``c V0 + D^T Q`` with the learned drive accumulated in the n_out space (Q); V is only
+materialised at a reference step or when a spike is possible, which the exact bound
+``|Q| >= min_i min(T_i, T_i - V0_i) / |D_i|`` decides (V0: V at the last materialisation; since
+c <= 1, V_i = c V0_i + D_i^T Q stays below T_i while that bound holds). So a quiet step (no
+reference, no spike) costs a few scalar ops while W == 0, and O(P n_out) once learning has
+happened, against O(N n_out) and more for an active step. `ops_*` count the arithmetic actually
+performed (a multiply-add, elementwise op, comparison or tanh counts 1).
+
+`LiteralSpikeCodingNetwork` computes the same discretisation the obvious way (full N x P Omega_s,
+full M^T r, psi and V every step) and is the test oracle for the fast core.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from common.scenario import SNN
+
+_RENORM_BELOW = 1e-3  # rescale the lazy r/M^T r/D r bases when their scalar decays below this
+
+
+def _draw(params: SNN, n_out: int, seed: int | Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fixed random matrices D (n_out x N), M (N x P) and theta (P,) from the seed."""
+    rng = np.random.default_rng(seed)
+    d = params.decoder_scale * rng.standard_normal((n_out, params.neurons))
+    m = params.dendrite_scale * rng.standard_normal((params.neurons, params.dendrites))
+    theta = params.theta_scale * rng.standard_normal(params.dendrites)
+    return d, m, theta
+
+
+def _costs(params: SNN, dt: float, literal: bool) -> tuple[float, float]:
+    """(nu', mu') of eq. 1 in spike units of r: nu dt, mu dt^2 (or the literal nu, mu)."""
+    return (params.nu, params.mu) if literal else (params.nu * dt, params.mu * dt * dt)
+
+
+class SpikeCodingNetwork:
+    """Fast exact core of the discretised eq. 1-3 (see the module docstring)."""
+
+    def __init__(self, params: SNN, dt: float, n_out: int = 3, seed: int | Sequence[int] = 0,
+                 max_spikes_per_step: int | None = None, literal_costs: bool = False) -> None:
+        if dt <= 0:
+            raise ValueError(f"dt: must be > 0 (got {dt})")
+        if n_out < 1:
+            raise ValueError(f"n_out: must be >= 1 (got {n_out})")
+        self.params, self.dt, self.n_out = params, float(dt), int(n_out)
+        n = self.n = params.neurons
+        self.p = params.dendrites
+        self.D, self.M, self.theta = _draw(params, n_out, seed)
+        self.nu_c, self.mu_c = _costs(params, dt, literal_costs)
+        self.T = 0.5 * (np.einsum("ij,ij->j", self.D, self.D) + self.nu_c + self.mu_c)  # thresholds
+        self.Omega_f = self.D.T @ self.D + self.mu_c * np.eye(n)  # fast weights, column i = reset of i
+        self.d_norm = np.sqrt(np.einsum("ij,ij->j", self.D, self.D))
+        self.a = math.exp(-params.lam * dt)  # per-step leak of r and V
+        self.g = 1.0 - math.exp(-params.k * dt)  # per-step gain of the error feedback
+        self.learn_rate = params.eta * dt
+        self.max_spikes = n if max_spikes_per_step is None else int(max_spikes_per_step)
+        # lazy state: r = s*rb, M^T r = s*xb, D r = s*uhb; V = c*V0 + D^T Q
+        self.s = 1.0
+        self.rb = np.zeros(n)
+        self.xb = np.zeros(self.p)
+        self.uhb = np.zeros(n_out)
+        self.c = 1.0
+        self.V0 = np.zeros(n)
+        self.Q = np.zeros(n_out)
+        self.rho = float(np.min(self.T / self.d_norm))  # |Q| below this: no neuron can reach threshold
+        self.W = np.zeros((n_out, self.p))  # Omega_s = D^T W
+        self.learned = False
+        self.steps = 0
+        self.spikes_total = 0
+        self.spikes_last_step = 0
+        self.fired_last_step = np.zeros(0, dtype=np.int64)
+        self.weight_updates = 0
+        self.ops_total = 0
+        self.ops_last_step = 0
+
+    # ------------------------------------------------------------------ outputs
+
+    @property
+    def u_hat(self) -> np.ndarray:
+        return self.s * self.uhb
+
+    @property
+    def r(self) -> np.ndarray:
+        return self.s * self.rb
+
+    @property
+    def V(self) -> np.ndarray:
+        """The membrane (materialised on demand; not counted in ops)."""
+        return self.c * self.V0 + self.D.T @ self.Q
+
+    @property
+    def Omega_s(self) -> np.ndarray:
+        return self.D.T @ self.W
+
+    def dense_ann_ops_per_step(self) -> int:
+        """MACs of a dense recurrent ANN with the same weights evaluated every step: encoder D^T e
+        (N n_out), fast recurrence Omega_f (N^2), dendrites M^T r (N P), slow Omega_s psi (N P),
+        decoder D r (n_out N), plus N elementwise activations."""
+        n, p, o = self.n, self.p, self.n_out
+        return n * o + n * n + 2 * n * p + o * n + n
+
+    # ------------------------------------------------------------------ dynamics
+
+    def step(self, u: np.ndarray | None) -> np.ndarray:
+        """Advance one dt (eq. 1-3); ``u`` is the reference if one arrived this step, else None."""
+        ops = 0
+        o, n, p = self.n_out, self.n, self.p
+        # 1. learned slow drive (eq. 2's Omega_s psi), accumulated in the n_out space, and the leak
+        s0 = self.s  # psi is taken at the r of the start of the step
+        psi = None
+        if self.learned:
+            psi = np.tanh(s0 * self.xb + self.theta)
+            ops += 3 * p
+        self.c *= self.a
+        self.Q *= self.a
+        ops += 1 + o
+        if self.learned:
+            self.Q += self.dt * (self.W @ psi)
+            ops += o * p + 2 * o
+        self.s *= self.a
+        ops += 1
+        v_live = False
+        V = self.V0
+        if u is not None:
+            # 2. error feedback: relax V toward D^T e - mu' r with gain g
+            u_arr = np.asarray(u, dtype=float)
+            if u_arr.shape != (o,) or not np.all(np.isfinite(u_arr)):
+                raise ValueError(f"u: must be {o} finite numbers (got {u!r})")
+            e = u_arr - self.s * self.uhb
+            V = self._materialise()
+            target = self.D.T @ e
+            ops += 2 * o + 2 * n * o + n
+            if self.mu_c:
+                target -= self.mu_c * (self.s * self.rb)
+                ops += 2 * n
+            V += self.g * (target - V)
+            ops += 2 * n
+            v_live = True
+            # 3. eq. 3, factored: Omega_s += eta dt (D^T e) psi^T  <=>  W += eta dt e psi^T
+            ops += 2 * o + 1
+            if float(e @ e) > self.params.error_threshold ** 2:
+                if psi is None:
+                    psi = np.tanh(s0 * self.xb + self.theta)
+                    ops += 3 * p
+                self.W += np.outer(self.learn_rate * e, psi)
+                ops += o + 2 * o * p
+                self.weight_updates += 1
+                self.learned = True
+        elif self.rho <= 0.0 or self.learned:
+            # rho <= 0: the spike cap left neurons above threshold; else an exact bound on V - T
+            if self.rho > 0.0:
+                ops += 2 * o + 1
+            if self.rho <= 0.0 or float(self.Q @ self.Q) >= self.rho * self.rho:
+                V = self._materialise()
+                ops += n * o + 2 * n
+                v_live = True
+        # 4. greedy spiking, one neuron at a time
+        fired: list[int] = []
+        if v_live:
+            T, Of, M, D = self.T, self.Omega_f, self.M, self.D
+            while len(fired) < self.max_spikes:
+                diff = V - T
+                i = int(np.argmax(diff))
+                ops += 2 * n
+                if diff[i] <= 0.0:
+                    break
+                inv = 1.0 / self.s
+                self.rb[i] += inv
+                self.xb += inv * M[i]
+                self.uhb += inv * D[:, i]
+                V -= Of[:, i]
+                ops += 2 + p + o + n
+                fired.append(i)
+            self.V0, self.c = V, 1.0
+            self.Q = np.zeros(o)
+            self.rho = float(np.min(np.minimum(self.T, self.T - V) / self.d_norm))
+            ops += 4 * n
+        if self.s < _RENORM_BELOW:
+            self.rb *= self.s
+            self.xb *= self.s
+            self.uhb *= self.s
+            self.s = 1.0
+            ops += n + p + o
+        self.steps += 1
+        self.fired_last_step = np.asarray(fired, dtype=np.int64)
+        self.spikes_last_step = len(fired)
+        self.spikes_total += len(fired)
+        self.ops_last_step = ops
+        self.ops_total += ops
+        return self.s * self.uhb
+
+    def _materialise(self) -> np.ndarray:
+        """V = c V0 + D^T Q as a fresh array (the caller counts the ops)."""
+        return self.c * self.V0 + self.D.T @ self.Q
+
+    # ------------------------------------------------------------------ checkpoints
+
+    _ARRAYS = ("D", "M", "theta", "rb", "xb", "uhb", "V0", "Q", "W")
+    _SCALARS = ("s", "c", "rho")
+    _COUNTERS = ("steps", "spikes_total", "spikes_last_step", "weight_updates", "ops_total", "ops_last_step")
+
+    def state_dict(self) -> dict[str, np.ndarray | int | float]:
+        """Everything needed to resume bit-identically (weights, lazy r / V state, counters)."""
+        d: dict[str, np.ndarray | int | float] = {k: getattr(self, k).copy() for k in self._ARRAYS}
+        d.update({k: float(getattr(self, k)) for k in self._SCALARS})
+        d.update({k: int(getattr(self, k)) for k in self._COUNTERS})
+        d["learned"] = int(self.learned)
+        d["fired_last_step"] = self.fired_last_step.copy()
+        return d
+
+    def load_state_dict(self, d: dict[str, np.ndarray | int | float]) -> None:
+        for k in self._ARRAYS:
+            arr = np.array(d[k], dtype=float)
+            if arr.shape != getattr(self, k).shape:
+                raise ValueError(f"state_dict[{k!r}]: shape {arr.shape} != {getattr(self, k).shape}")
+            setattr(self, k, arr)
+        for k in self._SCALARS:
+            setattr(self, k, float(d[k]))  # type: ignore[arg-type]
+        for k in self._COUNTERS:
+            setattr(self, k, int(d[k]))  # type: ignore[call-overload]
+        self.learned = bool(d["learned"])
+        self.fired_last_step = np.array(d.get("fired_last_step", []), dtype=np.int64)
+        # derived from D
+        self.T = 0.5 * (np.einsum("ij,ij->j", self.D, self.D) + self.nu_c + self.mu_c)
+        self.Omega_f = self.D.T @ self.D + self.mu_c * np.eye(self.n)
+        self.d_norm = np.sqrt(np.einsum("ij,ij->j", self.D, self.D))
+
+
+class LiteralSpikeCodingNetwork:
+    """Slow reference of the same discretisation: explicit r, V, psi, full N x P Omega_s each step."""
+
+    def __init__(self, params: SNN, dt: float, n_out: int = 3, seed: int | Sequence[int] = 0,
+                 max_spikes_per_step: int | None = None, literal_costs: bool = False) -> None:
+        self.params, self.dt = params, float(dt)
+        n = params.neurons
+        self.D, self.M, self.theta = _draw(params, n_out, seed)
+        nu_c, mu_c = _costs(params, dt, literal_costs)
+        self.mu_c = mu_c
+        self.T = np.array([(self.D[:, i] @ self.D[:, i] + nu_c + mu_c) / 2 for i in range(n)])
+        self.Omega_f = self.D.T @ self.D + mu_c * np.eye(n)
+        self.Omega_s = np.zeros((n, params.dendrites))
+        self.r = np.zeros(n)
+        self.V = np.zeros(n)
+        self.u_hat = np.zeros(n_out)
+        self.max_spikes = n if max_spikes_per_step is None else int(max_spikes_per_step)
+        self.spikes_total = 0
+        self.weight_updates = 0
+
+    def step(self, u: np.ndarray | None) -> np.ndarray:
+        a = math.exp(-self.params.lam * self.dt)
+        psi = np.tanh(self.M.T @ self.r + self.theta)
+        self.V = a * self.V + self.dt * (self.Omega_s @ psi)  # eq. 2: leak + slow drive
+        self.r = a * self.r  # r' = -lam r between spikes
+        self.u_hat = self.D @ self.r
+        if u is not None:
+            e = np.asarray(u, dtype=float) - self.u_hat
+            g = 1.0 - math.exp(-self.params.k * self.dt)
+            self.V = self.V + g * (self.D.T @ e - self.mu_c * self.r - self.V)  # eq. 2: k D^T e
+            if np.linalg.norm(e) > self.params.error_threshold:  # eq. 3
+                self.Omega_s += self.params.eta * self.dt * np.outer(self.D.T @ e, psi)
+                self.weight_updates += 1
+        for _ in range(self.max_spikes):
+            i = int(np.argmax(self.V - self.T))
+            if self.V[i] - self.T[i] <= 0:
+                break
+            self.r[i] += 1.0
+            self.V = self.V - self.Omega_f[:, i]
+            self.u_hat = self.D @ self.r
+            self.spikes_total += 1
+        return self.u_hat.copy()
