@@ -5,6 +5,8 @@
   steps (arrival order between publishers is not guaranteed, see DESIGN.md).
 - `CloudRecord` (``sim/cloud/record``): the cloud's per-step ``u``, targets, twin states and send
   mask for the batch, for the fleet's recorder (the twin side of the flight record).
+- the edge's flight log (``sim/edge/<id>/log``): its full per-step `StateBatch` for each batch,
+  while the control link (``uav/<id>/state``) carries only `telemetry_of` that batch;
 - `EdgeSummary` (``sim/edge/<id>/summary``): an edge's totals at the end of a run (spikes, ops,
   weight updates, rejections) and its spike raster.
 
@@ -24,6 +26,7 @@ from common.protocol import (
     MAX_UAV,
     SCHEMA_VERSION,
     ProtocolError,
+    StateBatch,
     _bin,
     _int,
     _Message,
@@ -181,3 +184,20 @@ def decode_edge_summary(payload: bytes) -> EdgeSummary:
         raster_neurons=_bin("raster_neurons", m["raster_neurons"], _I4, count),
         stats={str(k): _int(f"stats.{k}", v, 0) for k, v in stats.items()},
     )
+
+
+def flight_log_key(fleet: str, uav: int | str) -> str:
+    """Harness key of an edge's full per-step flight log (for the recorder; not control-link traffic)."""
+    from common.protocol import sim_key
+
+    return sim_key(fleet, "edge", str(uav), "log")
+
+
+def telemetry_of(batch: StateBatch) -> StateBatch:
+    """The control-link telemetry an edge sends once per batch: the batch's last step only (state
+    before and after it, its ``u_hat`` and spike count), with the batch's sequence number. The
+    cloud re-anchors its twin to the final row; the full per-step log goes to the harness."""
+    return StateBatch(uav=batch.uav, seq=batch.seq, step0=batch.step0 + batch.n - 1, n=1, p=batch.p[-2:],
+                      v=batch.v[-2:], u_hat=batch.u_hat[-1:], spikes=batch.spikes[-1:],
+                      weight_updates=batch.weight_updates, mode=batch.mode, ref_seq=batch.ref_seq,
+                      rejected=batch.rejected)

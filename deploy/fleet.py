@@ -7,7 +7,8 @@ fork), waits for their liveliness tokens, then acts as the lockstep clock and th
   ``j-1`` of every edge, which the cloud must hold before it re-anchors its twins; the next tick
   goes out only when every edge's telemetry and the cloud's record for tick ``j`` are in;
 - recorder: subscribes to the control link (``uav/*/ref``, ``uav/*/state``) to count messages and
-  payload bytes, and to the cloud's record, and fills the same `FlightRecord` the sim fills.
+  payload bytes, and to the edges' flight logs and the cloud's record, and fills the same
+  `FlightRecord` the sim fills.
 
 At the end (success, failure or Ctrl-C) every process it started is stopped (SIGTERM, then
 SIGKILL) and waited for; their logs are in ``<run>/logs``. A process that dies is reported with its
@@ -123,6 +124,7 @@ class FleetRecorder:
         self.steps_done = 0
         self.subs = [
             transport.subscribe(protocol.states_wildcard(fleet), self._on_state),
+            transport.subscribe(harness.flight_log_key(fleet, "*"), self._on_log),
             transport.subscribe(protocol.refs_wildcard(fleet), self._on_ref),
             transport.subscribe(harness.cloud_record_key(fleet), self._on_cloud_record),
             transport.subscribe(harness.edge_summary_key(fleet, "*"), self._on_summary),
@@ -142,15 +144,20 @@ class FleetRecorder:
                 self.counters.ref_bytes[uav - 1] += len(payload)
 
     def _on_state(self, key: str, payload: bytes) -> None:
+        """Control-link telemetry: counted (the flight data comes from the log)."""
         uav = protocol.uav_id_from_key(key)
-        b = self.stats.decode(protocol.decode_state, payload, uav=uav)
+        if uav is not None and 1 <= uav <= self.scenario.n_uavs:
+            with self.cond:
+                self.counters.state_msgs[uav - 1] += 1
+                self.counters.state_bytes[uav - 1] += len(payload)
+
+    def _on_log(self, key: str, payload: bytes) -> None:
+        b = self.stats.decode(protocol.decode_state, payload)
         if b is None or b.uav > self.scenario.n_uavs or b.step0 + b.n > self.scenario.steps:
             return
         i, k0, n = b.uav - 1, b.step0, b.n
         rec = self.record
         with self.cond:
-            self.counters.state_msgs[i] += 1
-            self.counters.state_bytes[i] += len(payload)
             rec.edge_p[k0:k0 + n + 1, i] = b.p
             rec.edge_v[k0:k0 + n + 1, i] = b.v
             rec.u_hat[k0:k0 + n, i] = b.u_hat

@@ -9,7 +9,7 @@ Per batch ``(k0, n)``:
 1. with twin sync, the cloud re-anchors each twin to the state its edge reported at step ``k0``;
 2. for each step ``k`` of the batch the cloud computes eq. 10, sends the scheduled references
    (encoded, decoded) and advances its twin; each edge steps its SNN and plant;
-3. each edge reports one `StateBatch` (its telemetry) for the batch.
+3. each edge reports its telemetry for the batch (`common.harness.telemetry_of`).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import numpy as np
 from cloud_service.core import CloudCore
 from common import protocol
 from common.clock import batch_plan
+from common.harness import telemetry_of
 from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario
 from edge_agent.agent import EdgeCore
@@ -116,16 +117,16 @@ def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | 
                     raster_rows.append(np.column_stack([np.full(len(es.fired), k), np.full(len(es.fired), i + 1),
                                                         es.fired]))
         for i, edge in enumerate(edges):
-            payload = protocol.StateBatch(
+            full = protocol.StateBatch(
                 uav=i + 1, seq=int(state_seq[i]), step0=k0, n=nb,
                 p=record.edge_p[k0:k0 + nb + 1, i], v=record.edge_v[k0:k0 + nb + 1, i],
                 u_hat=record.u_hat[k0:k0 + nb, i], spikes=record.spikes[k0:k0 + nb, i].astype(np.int64),
-                weight_updates=edge.snn.weight_updates, mode=edge.mode, ref_seq=int(last_ref_seq[i]),
-                rejected=0).encode()
+                weight_updates=edge.snn.weight_updates, mode=edge.mode, ref_seq=int(last_ref_seq[i]), rejected=0)
+            payload = telemetry_of(full).encode()
             state_seq[i] += 1
             counters.state_msgs[i] += 1
             counters.state_bytes[i] += len(payload)
-            reports[i] = protocol.decode_state_batch(payload)
+            reports[i] = protocol.decode_state(payload)
         if on_batch is not None:
             on_batch(k0 + nb, record)
     t_step = time.perf_counter() - t1

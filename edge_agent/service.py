@@ -5,8 +5,9 @@ liveliness token ``uav/<id>/alive`` and, in lockstep, follows the clock's ticks 
 Every payload is validated; an invalid one is counted and logged, never raised in a callback.
 
 Lockstep, per tick ``(seq, step0, n)``: wait for the cloud's manifest of that tick (which steps
-carry a reference for this UAV) and for those references, step the batch, publish one
-`StateBatch` (telemetry and acknowledgement). If the cloud is gone (its liveliness token vanished)
+carry a reference for this UAV) and for those references, step the batch, publish its
+flight log (``sim/edge/<id>/log``) and one telemetry `StateBatch` on the control link (the last
+step of the batch; it is also the acknowledgement). If the cloud is gone (its liveliness token vanished)
 the edge does not wait for it: it steps on its SNN alone (``hold``, later ``failsafe``).
 """
 
@@ -149,7 +150,8 @@ class EdgeService:
                            spikes=spikes, weight_updates=core.snn.weight_updates, mode=mode,
                            ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
         self._state_seq += 1
-        self.t.put(protocol.state_key(self.fleet, self.uav), batch.encode())
+        self.t.put(harness.flight_log_key(self.fleet, self.uav), batch.encode())
+        self.t.put(protocol.state_key(self.fleet, self.uav), harness.telemetry_of(batch).encode())
         return batch
 
     def summary(self) -> harness.EdgeSummary:
