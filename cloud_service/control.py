@@ -12,16 +12,24 @@ arrays; nothing is mutated. No Python loop runs over UAVs or UAV pairs: neighbou
 Obstacles (Table 2): a UAV detects an obstacle when it is within ``radius + r_d`` of its centre
 and the angle between the UAV's velocity and the direction to the centre is below ``fov_deg``.
 While detected, the UAV's target c_i is replaced by an avoidance waypoint (`obstacle_waypoints`).
-Table 2 alone is a guidance rule without a guarantee, so `control_law` adds (when
+Table 2 alone is a guidance rule without a guarantee (closed loop in flock6 it left 0.14-0.16 m
+to an obstacle surface, below r_s = 0.5), so `control_law` adds (when
 ``control.obstacle_repulsion``) the eq. 8-9 spring-damper against the obstacle surface
-(`obstacle_repulsion`) -- our documented safety term.
+(`obstacle_repulsion`) -- our documented safety term. It acts only within
+``r_o = r_s + 0.5 (r_d - r_s)`` of a surface: with the full r_d range it held UAVs in front of the
+obstacles (a potential-field local minimum; final flock6 formation error 0.49 m instead of 0.24).
+A UAV slower than ``MIN_SPEED`` looks along its target direction instead of its velocity
+(`flight_direction`), so it cannot come to rest in front of an obstacle it does not "see".
 
 Our choices, each documented where it is made:
 
 * ``control.collision_profile = "literal"`` uses eq. 9 as printed: the repulsion jumps from
   kc1/(r_d-r_s)^2 to 0 when a neighbour leaves N_i. ``"shifted"`` subtracts that value so the
   magnitude kc1 (1/(d-r_s)^2 - 1/(r_d-r_s)^2) is continuous and 0 at r_d (no chattering at the
-  r_d boundary); see the module tests and the TOML comments for the measured difference.
+  r_d boundary). Default: ``"shifted"``. Measured on flock6's 10 s hover (CVT neighbours sit
+  inside r_d, so both expand the formation): literal 0.278 m mean formation error, 0.29 m/s^2
+  mean |u[k] - u[k-1]| per UAV and step, 245 neighbour-set changes; shifted 0.246 m,
+  0.0044 m/s^2, none.
 * Singularity guard: eq. 9 blows up at |p_ij| = r_s and, as printed, *decreases* again inside
   r_s. We evaluate it with the gap ``max(|p_ij| - r_s, gap_floor)``, ``gap_floor = 0.05 (r_d -
   r_s)``: the repulsion is monotone in distance, finite, and maximal (kc1/gap_floor^2) for every
@@ -38,7 +46,7 @@ from scipy.spatial import cKDTree
 
 from common.scenario import Control, Obstacle
 
-#: Speed (m/s) below which a UAV has no flight direction: its FOV sees nothing (Table 2).
+#: Speed (m/s) below which the FOV looks along (target - p) instead of v (`flight_direction`).
 MIN_SPEED = 1e-3
 #: The singularity guard of eq. 9 as a fraction of (r_d - r_s) (see the module docstring).
 GAP_FLOOR_FRACTION = 0.05
@@ -131,7 +139,8 @@ def detect_obstacles(
     """Table 2's detection test: (n, K) bool, True where obstacle k is in UAV i's range and FOV.
 
     Range: |p_i - c_k| < radius_k + r_d. FOV: the angle between v_i and c_k - p_i is < fov_deg
-    (a UAV slower than ``MIN_SPEED`` has no flight direction and detects nothing).
+    (``v`` with |v| <= ``MIN_SPEED`` detects nothing; `obstacle_waypoints` passes the
+    `flight_direction` here).
     """
     p, v = _as_array(p), _as_array(v)
     centers, radii = _obstacle_arrays(obstacles)
@@ -229,8 +238,9 @@ def obstacle_repulsion(
 ) -> np.ndarray:
     """Our safety term: eq. 8-9 against the nearest obstacle surface point (n, 3).
 
-    For an obstacle whose surface is closer than r_d (distance d = |p - c| - radius), the surface
-    point acts as a static neighbour: -kc1 p_c (eq. 9 with |p_ij| = d, same guard and profile as
+    For an obstacle whose surface is closer than ``r_o = r_s + SAFETY_RANGE_FRACTION (r_d - r_s)``
+    (distance d = |p - c| - radius), the nearest surface point acts as a static neighbour:
+    -kc1 p_c (eq. 9 with |p_ij| = d and r_o in place of r_d; same guard and profile as
     `collision_avoidance`) plus the kc2 damper on the approaching part of the velocity only
     (kc2 v_ij with v_j = 0 would also brake motion along the surface).
     """
