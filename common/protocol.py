@@ -1,0 +1,680 @@
+"""Wire protocol: key expressions and msgpack messages (schema version 1). Pure: no Zenoh here.
+
+Keys live under ``neurotwin/<fleet>/`` (see DESIGN.md, "Wire protocol")::
+
+    uav/<id>/ref      Reference     cloud -> edge
+    uav/<id>/state    StateBatch    edge -> cloud, recorder
+    uav/<id>/alive    liveliness token of an edge agent
+    cloud/alive       liveliness token of the cloud service
+    scenario          queryable: the scenario text
+    sim/tick          Tick          lockstep clock
+    sim/ack/<name>    Ack           a service finished a tick
+    chaos/**          runtime fault commands
+
+Every payload is a msgpack map ``{"v": 1, "k": <kind>, ...fields}``. Arrays travel as msgpack
+``bin`` of little-endian float64 (``<f8``) or int32 (``<i4``): compact and bit-exact.
+
+Decoders validate type, shape, finiteness and range and raise only `ProtocolError`, whose
+``field`` names the offending field (``"payload"`` for framing problems). Constructors run the
+same validation, so a message that exists is a valid message. Services that must not raise
+(Zenoh callbacks) decode through `DecodeStats`, which counts rejections by field.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from dataclasses import field as dc_field
+from functools import lru_cache
+from types import MappingProxyType
+from typing import Any, TypeVar
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+ROOT = "neurotwin"
+MAX_PAYLOAD_BYTES = 1 << 20  # 1 MiB
+MAX_ABS = 1e6  # bound on |u|, |p|, |v| (and every other float on the wire)
+MAX_UAV = 1_000_000
+MAX_INT = 2**62  # bound on step, seq and counters
+MAX_BATCH = 100_000  # steps in one StateBatch
+MAX_STR = 64  # sender / ack name / mode length
+MAX_MAC = 64  # bytes
+MODES = ("track", "hold", "failsafe")
+
+_F8 = np.dtype("<f8")
+_I4 = np.dtype("<i4")
+_FLEET_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_CHUNK_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+class ProtocolError(ValueError):
+    """An invalid key or payload. ``field`` names what is wrong, ``reason`` says why."""
+
+    def __init__(self, reason: str, field: str = "payload") -> None:
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+# --------------------------------------------------------------------------- keys
+
+
+def validate_fleet(fleet: str) -> str:
+    """Return ``fleet`` if it is 1-64 letters, digits, ``-`` or ``_``; raise `ProtocolError` otherwise."""
+    if not isinstance(fleet, str) or not _FLEET_RE.match(fleet):
+        raise ProtocolError(f"must be 1-64 letters, digits, '-' or '_' (got {fleet!r})", "fleet")
+    return fleet
+
+
+def _uav_chunk(uav: int) -> str:
+    return str(_int("uav", uav, 1, MAX_UAV))
+
+
+def _chunks(what: str, parts: tuple[str, ...]) -> str:
+    for part in parts:
+        if not isinstance(part, str) or not (part in ("*", "**") or _CHUNK_RE.match(part)):
+            raise ProtocolError(f"key part must be '*', '**' or 1-64 of [A-Za-z0-9_.-] (got {part!r})", what)
+    return "/".join(parts)
+
+
+def fleet_prefix(fleet: str) -> str:
+    """``neurotwin/<fleet>``."""
+    return f"{ROOT}/{validate_fleet(fleet)}"
+
+
+def ref_key(fleet: str, uav: int) -> str:
+    """``neurotwin/<fleet>/uav/<id>/ref``: `Reference` from the cloud to one edge."""
+    return f"{fleet_prefix(fleet)}/uav/{_uav_chunk(uav)}/ref"
+
+
+def state_key(fleet: str, uav: int) -> str:
+    """``neurotwin/<fleet>/uav/<id>/state``: `StateBatch` telemetry from one edge."""
+    return f"{fleet_prefix(fleet)}/uav/{_uav_chunk(uav)}/state"
+
+
+def uav_alive_key(fleet: str, uav: int) -> str:
+    """``neurotwin/<fleet>/uav/<id>/alive``: liveliness token of one edge agent."""
+    return f"{fleet_prefix(fleet)}/uav/{_uav_chunk(uav)}/alive"
+
+
+def cloud_alive_key(fleet: str) -> str:
+    """``neurotwin/<fleet>/cloud/alive``: liveliness token of the cloud service."""
+    return f"{fleet_prefix(fleet)}/cloud/alive"
+
+
+def scenario_key(fleet: str) -> str:
+    """``neurotwin/<fleet>/scenario``: queryable serving the scenario."""
+    return f"{fleet_prefix(fleet)}/scenario"
+
+
+def sim_key(fleet: str, *parts: str) -> str:
+    """``neurotwin/<fleet>/sim/<parts...>`` (harness traffic; parts may be ``*`` / ``**``)."""
+    return f"{fleet_prefix(fleet)}/sim/{_chunks('sim', parts or ('**',))}"
+
+
+def chaos_key(fleet: str, *parts: str) -> str:
+    """``neurotwin/<fleet>/chaos/<parts...>`` (fault commands; parts may be ``*`` / ``**``)."""
+    return f"{fleet_prefix(fleet)}/chaos/{_chunks('chaos', parts or ('**',))}"
+
+
+def tick_key(fleet: str) -> str:
+    """``neurotwin/<fleet>/sim/tick``: the lockstep clock's `Tick`."""
+    return sim_key(fleet, "tick")
+
+
+def ack_key(fleet: str, name: str) -> str:
+    """``neurotwin/<fleet>/sim/ack/<name>``: a service's `Ack` (``name='*'`` to watch all)."""
+    return sim_key(fleet, "ack", name)
+
+
+def refs_wildcard(fleet: str) -> str:
+    """``neurotwin/<fleet>/uav/*/ref``."""
+    return f"{fleet_prefix(fleet)}/uav/*/ref"
+
+
+def states_wildcard(fleet: str) -> str:
+    """``neurotwin/<fleet>/uav/*/state``."""
+    return f"{fleet_prefix(fleet)}/uav/*/state"
+
+
+def uav_alive_wildcard(fleet: str) -> str:
+    """``neurotwin/<fleet>/uav/*/alive``."""
+    return f"{fleet_prefix(fleet)}/uav/*/alive"
+
+
+def control_wildcard(fleet: str) -> str:
+    """``neurotwin/<fleet>/uav/**``: everything per-UAV (ref, state)."""
+    return f"{fleet_prefix(fleet)}/uav/**"
+
+
+def fleet_wildcard(fleet: str) -> str:
+    """``neurotwin/<fleet>/**``."""
+    return f"{fleet_prefix(fleet)}/**"
+
+
+def uav_id_from_key(key: str) -> int | None:
+    """The UAV id in ``neurotwin/<fleet>/uav/<id>/...``, or None if ``key`` is not such a key."""
+    if not isinstance(key, str):
+        return None
+    parts = key.split("/")
+    if len(parts) < 5 or parts[0] != ROOT or parts[2] != "uav" or not _FLEET_RE.match(parts[1]):
+        return None
+    chunk = parts[3]
+    if not chunk.isascii() or not chunk.isdigit() or chunk.startswith("0") or len(chunk) > 7:
+        return None
+    uav = int(chunk)
+    return uav if 1 <= uav <= MAX_UAV else None
+
+
+@lru_cache(maxsize=4096)
+def _intersects(a: tuple[str, ...], b: tuple[str, ...]) -> bool:
+    if not a and not b:
+        return True
+    if a and a[0] == "**":
+        return _intersects(a[1:], b) or (bool(b) and _intersects(a, b[1:]))
+    if b and b[0] == "**":
+        return _intersects(a, b[1:]) or (bool(a) and _intersects(a[1:], b))
+    if not a or not b:
+        return False
+    if a[0] == b[0] or a[0] == "*" or b[0] == "*":
+        return _intersects(a[1:], b[1:])
+    return False
+
+
+def key_intersects(a: str, b: str) -> bool:
+    """Whether two key expressions share a key (``*`` = one chunk, ``**`` = zero or more chunks).
+
+    Covers the wildcards this project uses; Zenoh's in-chunk ``$*`` is not supported.
+    """
+    return _intersects(tuple(a.split("/")), tuple(b.split("/")))
+
+
+# --------------------------------------------------------------------------- validation helpers
+
+
+def _int(field: str, x: Any, lo: int, hi: int = MAX_INT) -> int:
+    if isinstance(x, bool | np.bool_) or not isinstance(x, int | np.integer):
+        raise ProtocolError(f"must be an integer (got {type(x).__name__})", field)
+    x = int(x)
+    if not lo <= x <= hi:
+        raise ProtocolError(f"out of range [{lo}, {hi}] (got {x})", field)
+    return x
+
+
+def _str(field: str, x: Any, allowed: tuple[str, ...] | None = None) -> str:
+    if not isinstance(x, str):
+        raise ProtocolError(f"must be a string (got {type(x).__name__})", field)
+    if allowed is not None and x not in allowed:
+        raise ProtocolError(f"must be one of {allowed} (got {x[:MAX_STR]!r})", field)
+    if not 1 <= len(x) <= MAX_STR:
+        raise ProtocolError(f"length must be 1..{MAX_STR} (got {len(x)})", field)
+    return x
+
+
+def _floats(field: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """A read-only, owned ``<f8`` array of ``shape`` with finite entries, |x| <= MAX_ABS."""
+    if isinstance(x, bytes | bytearray | memoryview | str):
+        raise ProtocolError("must be an array of numbers, not bytes/str", field)
+    try:
+        a = np.array(x, dtype=_F8)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise ProtocolError(f"not a numeric array ({e})", field) from None
+    return _check_floats(field, a, shape)
+
+
+def _check_floats(field: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    if a.shape != shape:
+        raise ProtocolError(f"shape must be {shape} (got {a.shape})", field)
+    # one pass: NaN fails every comparison, so this also rejects NaN and inf
+    if a.size <= 64:
+        ok = all(-MAX_ABS <= x <= MAX_ABS for x in a.ravel().tolist())
+    else:
+        ok = bool(a.max() <= MAX_ABS) and bool(a.min() >= -MAX_ABS)
+    if not ok:
+        if not np.isfinite(a).all():
+            raise ProtocolError("non-finite value (NaN or inf)", field)
+        raise ProtocolError(f"|value| exceeds {MAX_ABS:g}", field)
+    a.setflags(write=False)
+    return a
+
+
+def _ints(field: str, x: Any, n: int) -> np.ndarray:
+    """A read-only ``<i4`` array of length ``n`` with entries >= 0."""
+    if isinstance(x, bytes | bytearray | memoryview | str):
+        raise ProtocolError("must be an array of integers, not bytes/str", field)
+    try:
+        raw = np.array(x)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise ProtocolError(f"not an integer array ({e})", field) from None
+    if raw.shape != (n,):
+        raise ProtocolError(f"shape must be {(n,)} (got {raw.shape})", field)
+    if raw.size and raw.dtype.kind not in "iu":
+        raise ProtocolError(f"must hold integers (got dtype {raw.dtype})", field)
+    if raw.size and (raw.min() < 0 or raw.max() > np.iinfo(_I4).max):
+        raise ProtocolError("entries must be in [0, 2**31-1]", field)
+    a = raw.astype(_I4)
+    a.setflags(write=False)
+    return a
+
+
+def _bin(field: str, x: Any, dtype: np.dtype, count: int) -> np.ndarray:
+    if not isinstance(x, bytes):
+        raise ProtocolError(f"must be msgpack bin (got {type(x).__name__})", field)
+    if len(x) != count * dtype.itemsize:
+        raise ProtocolError(f"expected {count} x {dtype.str} = {count * dtype.itemsize} bytes (got {len(x)})", field)
+    return np.frombuffer(x, dtype=dtype)
+
+
+def _unpack(payload: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
+    """msgpack-decode ``payload`` into a map of ``kind`` with exactly the given fields."""
+    if isinstance(payload, bytearray | memoryview):
+        payload = bytes(payload)
+    if not isinstance(payload, bytes):
+        raise ProtocolError(f"must be bytes (got {type(payload).__name__})")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError(f"too large ({len(payload)} > {MAX_PAYLOAD_BYTES} bytes)")
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False, use_list=True)
+    except Exception as e:  # msgpack raises many types (ExtraData, FormatError, TypeError, ...)
+        raise ProtocolError(f"not valid msgpack ({type(e).__name__})") from None
+    if not isinstance(obj, dict):
+        raise ProtocolError(f"not a msgpack map (got {type(obj).__name__})")
+    if "v" not in obj:
+        raise ProtocolError("missing schema version", "v")
+    if obj["v"] != SCHEMA_VERSION or isinstance(obj["v"], bool):
+        raise ProtocolError(f"unsupported schema version {obj['v']!r} (expected {SCHEMA_VERSION})", "v")
+    if obj.get("k") != kind:
+        raise ProtocolError(f"wrong message kind {obj.get('k')!r} (expected {kind!r})", "k")
+    allowed = {"v", "k", *required, *optional}
+    extra = [k for k in obj if k not in allowed]
+    if extra:
+        raise ProtocolError("unexpected field", str(extra[0])[:MAX_STR])
+    for f in required:
+        if f not in obj:
+            raise ProtocolError("missing field", f)
+    return obj
+
+
+def _pack(obj: dict) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+class _Message:
+    """Equality and hash by encoded bytes (bit-exact for arrays)."""
+
+    def encode(self) -> bytes:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return self.encode() == other.encode()  # type: ignore[attr-defined]
+
+    def __hash__(self) -> int:
+        return hash(self.encode())
+
+
+def _set(obj: Any, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)
+
+
+# --------------------------------------------------------------------------- Reference
+
+
+@dataclass(frozen=True, eq=False)
+class Reference(_Message):
+    """Cloud -> edge control reference for one step (key ``uav/<id>/ref``).
+
+    ``u`` is the control input u_i of eq. 7-10 (3 floats). ``seq`` counts references sent to this
+    UAV from 0. ``twin`` optionally carries the virtual twin's state ``[p, v]`` (6 floats).
+    ``mac`` is reserved for an HMAC over `unsigned_bytes` (encoded only when set).
+    """
+
+    uav: int
+    step: int
+    seq: int
+    u: np.ndarray
+    sender: str = "cloud"
+    twin: np.ndarray | None = None
+    mac: bytes | None = None
+
+    def __post_init__(self) -> None:
+        _set(self, "uav", _int("uav", self.uav, 1, MAX_UAV))
+        _set(self, "step", _int("step", self.step, 0))
+        _set(self, "seq", _int("seq", self.seq, 0))
+        _set(self, "u", _floats("u", self.u, (3,)))
+        _set(self, "sender", _str("sender", self.sender))
+        if self.twin is not None:
+            _set(self, "twin", _floats("twin", self.twin, (6,)))
+        if self.mac is not None and (not isinstance(self.mac, bytes) or not 1 <= len(self.mac) <= MAX_MAC):
+            raise ProtocolError(f"must be 1..{MAX_MAC} bytes", "mac")
+
+    @property
+    def twin_p(self) -> np.ndarray | None:
+        return None if self.twin is None else self.twin[:3]
+
+    @property
+    def twin_v(self) -> np.ndarray | None:
+        return None if self.twin is None else self.twin[3:]
+
+    def _map(self) -> dict:
+        m: dict[str, Any] = {
+            "v": SCHEMA_VERSION,
+            "k": "ref",
+            "uav": self.uav,
+            "step": self.step,
+            "seq": self.seq,
+            "u": self.u.tobytes(),
+            "sender": self.sender,
+        }
+        if self.twin is not None:
+            m["twin"] = self.twin.tobytes()
+        return m
+
+    def unsigned_bytes(self) -> bytes:
+        """The encoding without ``mac``: what a later HMAC signs."""
+        return _pack(self._map())
+
+    def encode(self) -> bytes:
+        m = self._map()
+        if self.mac is not None:
+            m["mac"] = self.mac
+        return _pack(m)
+
+
+def decode_reference(payload: bytes, uav: int | None = None) -> Reference:
+    """Decode a `Reference`; if ``uav`` is given, the message must be for that UAV."""
+    m = _unpack(payload, "ref", ("uav", "step", "seq", "u", "sender"), ("twin", "mac"))
+    twin = m.get("twin")
+    ref = Reference(
+        uav=_expect_uav(m["uav"], uav),
+        step=m["step"],
+        seq=m["seq"],
+        u=_bin("u", m["u"], _F8, 3),
+        sender=m["sender"],
+        twin=None if twin is None else _bin("twin", twin, _F8, 6),
+        mac=m.get("mac"),
+    )
+    return ref
+
+
+def _expect_uav(got: Any, expected: int | None) -> int:
+    got = _int("uav", got, 1, MAX_UAV)
+    if expected is not None and got != expected:
+        raise ProtocolError(f"expected UAV {expected} (got {got})", "uav")
+    return got
+
+
+# --------------------------------------------------------------------------- StateBatch
+
+
+@dataclass(frozen=True, eq=False)
+class StateBatch(_Message):
+    """Edge -> cloud/recorder telemetry for ``n`` steps (key ``uav/<id>/state``).
+
+    ``p[k], v[k]`` (shape (n+1, 3)) are the state at step ``step0 + k``: row 0 is the state before
+    the first step, row k the state after step ``step0 + k - 1``. ``u_hat[k]`` (n, 3) is the SNN
+    output applied at step ``step0 + k`` and ``spikes[k]`` its spike count. ``seq`` counts
+    batches from this edge; ``weight_updates`` and ``rejected`` are cumulative; ``ref_seq`` is
+    the last reference seq received (-1 if none).
+    """
+
+    uav: int
+    seq: int
+    step0: int
+    n: int
+    p: np.ndarray
+    v: np.ndarray
+    u_hat: np.ndarray
+    spikes: np.ndarray
+    weight_updates: int = 0
+    mode: str = "track"
+    ref_seq: int = -1
+    rejected: int = 0
+
+    def __post_init__(self) -> None:
+        _set(self, "uav", _int("uav", self.uav, 1, MAX_UAV))
+        _set(self, "seq", _int("seq", self.seq, 0))
+        _set(self, "step0", _int("step0", self.step0, 0))
+        n = _int("n", self.n, 1, MAX_BATCH)
+        _set(self, "n", n)
+        _set(self, "p", _floats("p", self.p, (n + 1, 3)))
+        _set(self, "v", _floats("v", self.v, (n + 1, 3)))
+        _set(self, "u_hat", _floats("u_hat", self.u_hat, (n, 3)))
+        _set(self, "spikes", _ints("spikes", self.spikes, n))
+        _set(self, "weight_updates", _int("weight_updates", self.weight_updates, 0))
+        _set(self, "mode", _str("mode", self.mode, MODES))
+        _set(self, "ref_seq", _int("ref_seq", self.ref_seq, -1))
+        _set(self, "rejected", _int("rejected", self.rejected, 0))
+
+    @property
+    def last_step(self) -> int:
+        """The step index of the last state row (``step0 + n``)."""
+        return self.step0 + self.n
+
+    def encode(self) -> bytes:
+        return _pack(
+            {
+                "v": SCHEMA_VERSION,
+                "k": "state",
+                "uav": self.uav,
+                "seq": self.seq,
+                "step0": self.step0,
+                "n": self.n,
+                "p": self.p.tobytes(),
+                "vel": self.v.tobytes(),
+                "u_hat": self.u_hat.tobytes(),
+                "spikes": self.spikes.tobytes(),
+                "weight_updates": self.weight_updates,
+                "mode": self.mode,
+                "ref_seq": self.ref_seq,
+                "rejected": self.rejected,
+            }
+        )
+
+
+_STATE_FIELDS = (
+    "uav",
+    "seq",
+    "step0",
+    "n",
+    "p",
+    "vel",
+    "u_hat",
+    "spikes",
+    "weight_updates",
+    "mode",
+    "ref_seq",
+    "rejected",
+)
+
+
+def decode_state(payload: bytes, uav: int | None = None) -> StateBatch:
+    """Decode a `StateBatch`; if ``uav`` is given, the message must be from that UAV.
+
+    On the wire the velocity ``v`` is spelled ``vel`` (``v`` is the schema version); errors name
+    the dataclass field.
+    """
+    m = _unpack(payload, "state", _STATE_FIELDS)
+    n = _int("n", m["n"], 1, MAX_BATCH)
+    spikes = _bin("spikes", m["spikes"], _I4, n)
+    if spikes.size and spikes.min() < 0:
+        raise ProtocolError("entries must be >= 0", "spikes")
+    return StateBatch(
+        uav=_expect_uav(m["uav"], uav),
+        seq=m["seq"],
+        step0=m["step0"],
+        n=n,
+        p=_bin("p", m["p"], _F8, 3 * (n + 1)).reshape(n + 1, 3),
+        v=_bin("v", m["vel"], _F8, 3 * (n + 1)).reshape(n + 1, 3),
+        u_hat=_bin("u_hat", m["u_hat"], _F8, 3 * n).reshape(n, 3),
+        spikes=spikes,
+        weight_updates=m["weight_updates"],
+        mode=m["mode"],
+        ref_seq=m["ref_seq"],
+        rejected=m["rejected"],
+    )
+
+
+# --------------------------------------------------------------------------- Tick / Ack
+
+
+def _need(field: str, x: Any) -> Mapping[int, int]:
+    if not isinstance(x, Mapping):
+        raise ProtocolError(f"must be a map uav -> seq (got {type(x).__name__})", field)
+    out = {}
+    for k, s in x.items():
+        out[_int(f"{field}.key", k, 1, MAX_UAV)] = _int(f"{field}[{k}]", s, -1)
+    return MappingProxyType(dict(sorted(out.items())))
+
+
+@dataclass(frozen=True, eq=False)
+class Tick(_Message):
+    """Lockstep clock tick (key ``sim/tick``): run steps ``step0 .. step0+n-1``.
+
+    ``need_refs[uav]`` is the reference seq edge ``uav`` must hold before stepping ``step0``;
+    ``need_states[uav]`` the state seq the cloud must hold first (-1: nothing needed). Making
+    every dependency explicit keeps a run deterministic whatever the arrival order.
+    """
+
+    seq: int
+    step0: int
+    n: int = 1
+    need_refs: Mapping[int, int] = dc_field(default_factory=dict)
+    need_states: Mapping[int, int] = dc_field(default_factory=dict)
+    stop: bool = False
+
+    def __post_init__(self) -> None:
+        _set(self, "seq", _int("seq", self.seq, 0))
+        _set(self, "step0", _int("step0", self.step0, 0))
+        _set(self, "n", _int("n", self.n, 0, MAX_BATCH))
+        _set(self, "need_refs", _need("need_refs", self.need_refs))
+        _set(self, "need_states", _need("need_states", self.need_states))
+        if not isinstance(self.stop, bool | np.bool_):
+            raise ProtocolError(f"must be a bool (got {type(self.stop).__name__})", "stop")
+        _set(self, "stop", bool(self.stop))
+
+    def encode(self) -> bytes:
+        return _pack(
+            {
+                "v": SCHEMA_VERSION,
+                "k": "tick",
+                "seq": self.seq,
+                "step0": self.step0,
+                "n": self.n,
+                "need_refs": dict(self.need_refs),
+                "need_states": dict(self.need_states),
+                "stop": self.stop,
+            }
+        )
+
+
+def decode_tick(payload: bytes) -> Tick:
+    """Decode a `Tick`."""
+    m = _unpack(payload, "tick", ("seq", "step0", "n", "need_refs", "need_states", "stop"))
+    return Tick(
+        seq=m["seq"], step0=m["step0"], n=m["n"], need_refs=m["need_refs"], need_states=m["need_states"], stop=m["stop"]
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Ack(_Message):
+    """A service finished tick ``tick_seq`` (key ``sim/ack/<name>``)."""
+
+    name: str
+    tick_seq: int
+
+    def __post_init__(self) -> None:
+        _set(self, "name", _str("name", self.name))
+        _set(self, "tick_seq", _int("tick_seq", self.tick_seq, 0))
+
+    def encode(self) -> bytes:
+        return _pack({"v": SCHEMA_VERSION, "k": "ack", "name": self.name, "tick_seq": self.tick_seq})
+
+
+def decode_ack(payload: bytes) -> Ack:
+    """Decode an `Ack`."""
+    m = _unpack(payload, "ack", ("name", "tick_seq"))
+    return Ack(name=m["name"], tick_seq=m["tick_seq"])
+
+
+Message = Reference | StateBatch | Tick | Ack
+_DECODERS: dict[str, Callable[[bytes], Any]] = {
+    "ref": decode_reference,
+    "state": decode_state,
+    "tick": decode_tick,
+    "ack": decode_ack,
+}
+
+
+def peek_kind(payload: bytes) -> str | None:
+    """The ``k`` field of a payload if it is a v1 msgpack map with a known kind, else None."""
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:
+        return None
+    if not isinstance(obj, dict) or obj.get("v") != SCHEMA_VERSION:
+        return None
+    k = obj.get("k")
+    return k if isinstance(k, str) and k in _DECODERS else None
+
+
+def decode_any(payload: bytes) -> Message:
+    """Decode any message by its ``k`` field."""
+    kind = peek_kind(payload) if isinstance(payload, bytes) and len(payload) <= MAX_PAYLOAD_BYTES else None
+    if kind is None:
+        _unpack(payload, "?", ())  # raises with the precise reason
+        raise ProtocolError("unknown message kind", "k")  # pragma: no cover
+    return _DECODERS[kind](payload)
+
+
+# --------------------------------------------------------------------------- counting
+
+
+T = TypeVar("T")
+
+
+class DecodeStats:
+    """Counts accepted payloads and rejections by field, for services that must not raise.
+
+    ``stats.decode(decode_reference, payload, uav=3)`` returns the message or None.
+    Thread-safe (Zenoh callbacks run on Zenoh's threads).
+    """
+
+    def __init__(self) -> None:
+        self.accepted = 0
+        self.rejected: Counter[str] = Counter()
+        self.last_error: ProtocolError | None = None
+        self._lock = threading.Lock()
+
+    def decode(self, decoder: Callable[..., T], payload: bytes, **kwargs: Any) -> T | None:
+        try:
+            msg = decoder(payload, **kwargs)
+        except ProtocolError as e:
+            self.reject(e)
+            return None
+        with self._lock:
+            self.accepted += 1
+        return msg
+
+    def reject(self, err: ProtocolError) -> None:
+        with self._lock:
+            self.rejected[err.field] += 1
+            self.last_error = err
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def as_dict(self) -> dict[str, Any]:
+        with self._lock:
+            return {
+                "accepted": self.accepted,
+                "rejected": self.rejected_total,
+                "rejected_by_field": dict(self.rejected),
+            }
