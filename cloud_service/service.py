@@ -7,8 +7,8 @@ counted and logged, never raised inside a callback.
 
 Lockstep, per tick ``(seq, step0, n, need_states)``: wait until it holds the edge telemetry the
 tick names (an edge that is gone is not waited for), re-anchor the twins to it (twin sync), step
-the batch, publish the references, then the batch manifest (for the edges) and the cloud record
-(for the recorder).
+the batch, publish the references, then the batch manifest (for the edges). The per-step cloud
+record (for the recorder) goes out in chunks of ``RECORD_CHUNK_STEPS`` steps and at the stop tick.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from common.transport import Transport
 
 log = logging.getLogger("neurotwin.cloud")
 
+RECORD_CHUNK_STEPS = 250  # cloud-record chunk size (harness traffic, sent to the recorder)
 WAIT_S = 10.0  # longest wait for telemetry a tick names (then the twin runs on without it)
 
 
@@ -45,6 +46,7 @@ class CloudService:
         self._states: dict[int, dict[int, StateBatch]] = {}  # uav -> seq -> batch (recent only)
         self._alive: set[int] = set()
         self._ticks: queue.Queue[protocol.Tick] = queue.Queue()
+        self._record: list[tuple] = []  # batches not yet sent to the recorder
         self._scenario_bytes = dumps(scenario).encode("utf-8")
         self._subs = [
             transport.subscribe(protocol.states_wildcard(fleet), self._on_state),
@@ -123,9 +125,23 @@ class CloudService:
                 ref_steps.setdefault(int(i) + 1, []).append(k)
         self.t.put(harness.manifest_key(self.fleet),
                    harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=n, ref_steps=ref_steps).encode())
-        self.t.put(harness.cloud_record_key(self.fleet),
-                   harness.CloudRecord(tick_seq=tick.seq, step0=tick.step0, n=n, uavs=N, u=u, targets=targets,
-                                       twin_p=twin_p, twin_v=twin_v, sent=sent).encode())
+        self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent))
+        if sum(r[2] for r in self._record) >= RECORD_CHUNK_STEPS:
+            self.flush_record()
+
+    def flush_record(self) -> None:
+        """Send the buffered per-step record (contiguous batches) as one `CloudRecord` chunk."""
+        if not self._record:
+            return
+        parts, self._record = self._record, []
+        rec = harness.CloudRecord(
+            tick_seq=parts[-1][0], step0=parts[0][1], n=sum(p[2] for p in parts), uavs=self.scenario.n_uavs,
+            u=np.concatenate([p[3] for p in parts]), targets=np.concatenate([p[4] for p in parts]),
+            # each batch's row 0 is its re-anchored start state, as in the sim's record
+            twin_p=np.concatenate([p[5][:-1] for p in parts] + [parts[-1][5][-1:]]),
+            twin_v=np.concatenate([p[6][:-1] for p in parts] + [parts[-1][6][-1:]]),
+            sent=np.concatenate([p[7] for p in parts]))
+        self.t.put(harness.cloud_record_key(self.fleet), rec.encode())
 
     def run_lockstep(self, stop: threading.Event) -> None:
         """Follow the clock until a stop tick or ``stop``."""
@@ -135,6 +151,7 @@ class CloudService:
             except queue.Empty:
                 continue
             if tick.stop:
+                self.flush_record()
                 return
             self.step_batch(tick)
 

@@ -5,7 +5,7 @@ fork), waits for their liveliness tokens, then acts as the lockstep clock and th
 
 - clock: one `Tick` per batch of `common.clock.batch_plan`; tick ``j`` names the state batch
   ``j-1`` of every edge, which the cloud must hold before it re-anchors its twins; the next tick
-  goes out only when every edge's telemetry and the cloud's record for tick ``j`` are in;
+  goes out only when every edge's telemetry for tick ``j`` is in;
 - recorder: subscribes to the control link (``uav/*/ref``, ``uav/*/state``) to count messages and
   payload bytes, and to the edges' flight logs and the cloud's record, and fills the same
   `FlightRecord` the sim fills.
@@ -79,9 +79,12 @@ class ProcessGroup:
         self.procs.append(proc)
         return proc
 
+    stopping: bool = False  # set once the stop tick is out: services then exit 0 by themselves
+
     def deaths(self) -> list[ManagedProcess]:
         """Processes that exited without being told to."""
-        return [p for p in self.procs if not p.planned_exit and p.popen.poll() is not None]
+        return [p for p in self.procs if not p.planned_exit and p.popen.poll() is not None
+                and not (self.stopping and p.popen.returncode == 0)]
 
     def check(self) -> None:
         dead = self.deaths()
@@ -118,7 +121,8 @@ class FleetRecorder:
         self.stats = DecodeStats()
         self.cond = threading.Condition()
         self.state_seen: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}  # uav -> state seqs
-        self.cloud_seen: set[int] = set()  # tick seqs
+        self.log_steps: dict[int, int] = {i: 0 for i in range(1, n + 1)}  # steps of flight log received
+        self.cloud_steps = 0  # steps of cloud record received
         self.summaries: dict[int, harness.EdgeSummary] = {}
         self.alive: set[str] = set()
         self.steps_done = 0
@@ -144,12 +148,17 @@ class FleetRecorder:
                 self.counters.ref_bytes[uav - 1] += len(payload)
 
     def _on_state(self, key: str, payload: bytes) -> None:
-        """Control-link telemetry: counted (the flight data comes from the log)."""
+        """Control-link telemetry: counted, and its seq marks the edge's batch done (the flight data
+        comes from the log)."""
         uav = protocol.uav_id_from_key(key)
-        if uav is not None and 1 <= uav <= self.scenario.n_uavs:
-            with self.cond:
-                self.counters.state_msgs[uav - 1] += 1
-                self.counters.state_bytes[uav - 1] += len(payload)
+        b = self.stats.decode(protocol.decode_state, payload, uav=uav)
+        if b is None or b.uav > self.scenario.n_uavs:
+            return
+        with self.cond:
+            self.counters.state_msgs[b.uav - 1] += 1
+            self.counters.state_bytes[b.uav - 1] += len(payload)
+            self.state_seen[b.uav].add(b.seq)
+            self.cond.notify_all()
 
     def _on_log(self, key: str, payload: bytes) -> None:
         b = self.stats.decode(protocol.decode_state, payload)
@@ -163,7 +172,7 @@ class FleetRecorder:
             rec.u_hat[k0:k0 + n, i] = b.u_hat
             rec.spikes[k0:k0 + n, i] = b.spikes
             rec.mode[k0:k0 + n, i] = MODE_CODES[b.mode]
-            self.state_seen[b.uav].add(b.seq)
+            self.log_steps[b.uav] += n
             self.cond.notify_all()
 
     def _on_cloud_record(self, key: str, payload: bytes) -> None:
@@ -177,7 +186,7 @@ class FleetRecorder:
             rec.twin_p[k0:k0 + n + 1] = c.twin_p
             rec.twin_v[k0:k0 + n + 1] = c.twin_v
             rec.ref_sent[k0:k0 + n] = c.sent
-            self.cloud_seen.add(c.tick_seq)
+            self.cloud_steps += n
             self.cond.notify_all()
 
     def _on_summary(self, key: str, payload: bytes) -> None:
@@ -251,14 +260,18 @@ def run_fleet(
         for j, (k0, n) in enumerate(batches):
             need = {u: j - 1 for u in ids} if j > 0 else {}
             transport.put(protocol.tick_key(fleet), protocol.Tick(seq=j, step0=k0, n=n, need_states=need).encode())
-            recorder.wait(lambda j=j: j in rec.cloud_seen and all(j in rec.state_seen[u] for u in ids),
+            recorder.wait(lambda j=j: all(j in rec.state_seen[u] for u in ids),
                           STEP_TIMEOUT_S, procs, f"tick {j} (steps {k0}..{k0 + n - 1})")
             recorder.steps_done = k0 + n
             if on_batch is not None:
                 on_batch(k0 + n, recorder)
+        procs.stopping = True
         transport.put(protocol.tick_key(fleet),
                       protocol.Tick(seq=len(batches), step0=scenario.steps, n=0, stop=True).encode())
-        recorder.wait(lambda: len(rec.summaries) == len(ids), STEP_TIMEOUT_S, procs, "the edges' summaries")
+        steps = scenario.steps
+        recorder.wait(lambda: len(rec.summaries) == len(ids) and rec.cloud_steps >= steps
+                      and all(rec.log_steps[u] >= steps for u in ids),
+                      STEP_TIMEOUT_S, procs, "the edges' summaries and the flight records")
         t_step = time.perf_counter() - t1
     finally:
         if recorder is not None:

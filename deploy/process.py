@@ -23,6 +23,10 @@ from common.transport import Transport, ZenohTransport
 
 log = logging.getLogger("neurotwin")
 
+# After the stop tick a service lingers this long (or until SIGTERM) before it closes its session:
+# Zenoh drops puts still queued when a session closes, and the final summaries must arrive.
+LINGER_S = 3.0
+
 
 def _stop_on_signals() -> threading.Event:
     stop = threading.Event()
@@ -70,6 +74,7 @@ def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", 
         log.info("cloud up: fleet %s, scenario %s, %d UAVs", fleet, scenario.name, scenario.n_uavs)
         try:
             service.run_lockstep(stop)
+            stop.wait(LINGER_S)
         finally:
             service.close()
     finally:
@@ -89,6 +94,7 @@ def serve_edge(uav: int, connect: list[str], fleet: str = "default", scenario: S
         log.info("edge %d up: fleet %s, scenario %s", uav, fleet, scenario.name)
         try:
             service.run_lockstep(stop)
+            stop.wait(LINGER_S)
         finally:
             service.close()
     finally:

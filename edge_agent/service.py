@@ -5,9 +5,10 @@ liveliness token ``uav/<id>/alive`` and, in lockstep, follows the clock's ticks 
 Every payload is validated; an invalid one is counted and logged, never raised in a callback.
 
 Lockstep, per tick ``(seq, step0, n)``: wait for the cloud's manifest of that tick (which steps
-carry a reference for this UAV) and for those references, step the batch, publish its
-flight log (``sim/edge/<id>/log``) and one telemetry `StateBatch` on the control link (the last
-step of the batch; it is also the acknowledgement). If the cloud is gone (its liveliness token vanished)
+carry a reference for this UAV) and for those references, step the batch, publish one
+telemetry `StateBatch` on the control link (the last step of the batch; it is also the
+acknowledgement). The full per-step flight log goes to ``sim/edge/<id>/log`` in chunks of
+``LOG_CHUNK_STEPS`` steps and at the stop tick. If the cloud is gone (its liveliness token vanished)
 the edge does not wait for it: it steps on its SNN alone (``hold``, later ``failsafe``).
 """
 
@@ -30,6 +31,7 @@ from edge_agent.agent import EdgeCore
 
 log = logging.getLogger("neurotwin.edge")
 
+LOG_CHUNK_STEPS = 250  # flight-log chunk size (harness traffic, sent to the recorder)
 WAIT_S = 10.0  # longest wait for a message the harness says must come (then step without it)
 
 
@@ -54,6 +56,13 @@ class EdgeService:
         self._last_ref_seq = -1
         self._state_seq = 0
         self._step = 0
+        steps = scenario.steps
+        self._log_p = np.zeros((steps + 1, 3))
+        self._log_v = np.zeros((steps + 1, 3))
+        self._log_u_hat = np.zeros((steps, 3))
+        self._log_spikes = np.zeros(steps, dtype=np.int64)
+        self._log_from = 0  # first step not yet sent in a flight-log chunk
+        self._log_seq = 0
         self._raster_steps: list[np.ndarray] = []
         self._raster_neurons: list[np.ndarray] = []
         self._subs = [
@@ -150,9 +159,27 @@ class EdgeService:
                            spikes=spikes, weight_updates=core.snn.weight_updates, mode=mode,
                            ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
         self._state_seq += 1
-        self.t.put(harness.flight_log_key(self.fleet, self.uav), batch.encode())
         self.t.put(protocol.state_key(self.fleet, self.uav), harness.telemetry_of(batch).encode())
+        end = step0 + n
+        if step0 >= 0 and end <= self.scenario.steps:
+            self._log_p[step0:end + 1], self._log_v[step0:end + 1] = p, v
+            self._log_u_hat[step0:end], self._log_spikes[step0:end] = u_hat, spikes
+            if end - self._log_from >= LOG_CHUNK_STEPS:
+                self.flush_log(end)
         return batch
+
+    def flush_log(self, end: int) -> None:
+        """Send the flight log of steps ``[log_from, end)`` as one chunk (harness traffic)."""
+        k0 = self._log_from
+        if end <= k0:
+            return
+        chunk = StateBatch(uav=self.uav, seq=self._log_seq, step0=k0, n=end - k0, p=self._log_p[k0:end + 1],
+                           v=self._log_v[k0:end + 1], u_hat=self._log_u_hat[k0:end], spikes=self._log_spikes[k0:end],
+                           weight_updates=self.core.snn.weight_updates, mode=self.core.mode,
+                           ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
+        self.t.put(harness.flight_log_key(self.fleet, self.uav), chunk.encode())
+        self._log_seq += 1
+        self._log_from = end
 
     def summary(self) -> harness.EdgeSummary:
         snn = self.core.snn
@@ -172,6 +199,9 @@ class EdgeService:
             except queue.Empty:
                 continue
             if tick.stop:
+                with self._cond:
+                    done = self._step
+                self.flush_log(done)
                 self.t.put(harness.edge_summary_key(self.fleet, self.uav), self.summary().encode())
                 return
             self.step_batch(tick.seq, tick.step0, tick.n)

@@ -72,8 +72,7 @@ def test_cli_sim_writes_report(tmp_path):
     assert len(report["uavs"]) == 6
     assert REPORT_UAV_KEYS <= set(report["uavs"][0])
     assert REPORT_FLEET_KEYS <= set(report["fleet"])
-    sc = load_builtin("flock6")
-    ref_b, state_b = baseline_sizes(sc)
+    ref_b, state_b = baseline_sizes(load_builtin("flock6").with_steps(120))
     bw = report["fleet"]["bandwidth"]
     assert bw["baseline_msgs"] == 2 * 6 * 120
     assert bw["saving"] == pytest.approx(1 - bw["bytes"] / bw["baseline_bytes"])
