@@ -1,0 +1,105 @@
+"""Integration: a real router, cloud and edge processes on loopback, checked against the sim."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.scenario import load_builtin
+from deploy.fleet import FleetError, run_fleet
+from deploy.sim import run_sim
+
+pytestmark = pytest.mark.integration
+
+
+def _processes_mentioning(text: str) -> list[str]:
+    """Command lines of live processes that mention ``text`` (to find orphans)."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd:
+            found.append(cmd)
+    return found
+
+
+@pytest.fixture(scope="module")
+def short_flock():
+    # 120 steps: the 50 continuous one-step batches, then 14 five-step batches
+    return load_builtin("flock6").with_steps(120)
+
+
+@pytest.fixture(scope="module")
+def fleet_and_sim(short_flock, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("fleet")
+    fleet = run_fleet(short_flock, run_dir)
+    return run_dir, fleet, run_sim(short_flock)
+
+
+def test_fleet_matches_sim(fleet_and_sim):
+    _, fleet, sim = fleet_and_sim
+    f, s = fleet.record, sim.record
+    assert np.array_equal(f.spikes, s.spikes)
+    for name in ("edge_p", "edge_v", "twin_p", "twin_v", "u", "u_hat", "targets"):
+        np.testing.assert_allclose(getattr(f, name), getattr(s, name), rtol=0, atol=1e-12, err_msg=name)
+    assert np.array_equal(f.ref_sent, s.ref_sent)
+    assert fleet.neurons == sim.neurons and fleet.snn_ops == sim.snn_ops
+    for name in ("ref_msgs", "ref_bytes", "state_msgs", "state_bytes"):
+        assert np.array_equal(getattr(fleet.counters, name), getattr(sim.counters, name)), name
+    key = np.lexsort(fleet.raster.T[::-1])
+    skey = np.lexsort(sim.raster.T[::-1])
+    assert np.array_equal(fleet.raster[key], sim.raster[skey])
+
+
+def test_fleet_leaves_no_process_and_writes_logs(fleet_and_sim):
+    run_dir, _, _ = fleet_and_sim
+    assert not _processes_mentioning(str(run_dir))
+    logs = sorted(p.name for p in (run_dir / "logs").iterdir())
+    assert logs == sorted(["router.log", "cloud.log"] + [f"edge{i}.log" for i in range(1, 7)])
+
+
+def test_dead_edge_is_reported_with_name_and_status(short_flock, tmp_path):
+    def kill_edge(done, recorder):
+        if done >= 60:
+            os.kill(procs_holder["pid"], 9)
+
+    procs_holder: dict[str, int] = {}
+    import deploy.fleet as fleet_mod
+
+    original = fleet_mod.ProcessGroup.start
+
+    def start(self, name, argv):
+        proc = original(self, name, argv)
+        if name == "edge3":
+            procs_holder["pid"] = proc.popen.pid
+        return proc
+
+    fleet_mod.ProcessGroup.start = start
+    try:
+        with pytest.raises(FleetError, match=r"process edge3 exited with status -9"):
+            run_fleet(short_flock, tmp_path, on_batch=kill_edge)
+    finally:
+        fleet_mod.ProcessGroup.start = original
+    assert not _processes_mentioning(str(tmp_path))
+
+
+def test_cli_fleet_up_writes_fleet_report(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "fleet", "up", "--scenario", "deploy15", "--steps", "60",
+                           "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["mode"] == "fleet" and report["n_uavs"] == 15 and report["steps"] == 60
+    assert all(u["ref_msgs"] == 50 + 2 for u in report["uavs"])  # 50 continuous, then steps 50 and 55
+    assert report["fleet"]["safety_violations"] == 0
+    assert not _processes_mentioning(str(out))
