@@ -201,3 +201,69 @@ def telemetry_of(batch: StateBatch) -> StateBatch:
                       v=batch.v[-2:], u_hat=batch.u_hat[-1:], spikes=batch.spikes[-1:],
                       weight_updates=batch.weight_updates, mode=batch.mode, ref_seq=batch.ref_seq,
                       rejected=batch.rejected)
+
+
+# --------------------------------------------------------------------------- chaos fate notes
+
+FATES = ("dropped", "delayed", "corrupted")
+MAX_KEY = 256
+
+
+def fate_key(fleet: str) -> str:
+    """Harness key of the chaos layer's `FateNote` s (lockstep only)."""
+    from common.protocol import sim_key
+
+    return sim_key(fleet, "fate")
+
+
+@dataclass(frozen=True, eq=False)
+class FateNote(_Message):
+    """The chaos layer's word, in lockstep, on one control-link message it did not deliver intact
+    and on time (key ``sim/fate``), published on the sender's session before (or instead of) it.
+
+    ``key`` is the message's key (``.../uav/<id>/ref`` or ``.../state``), ``kind`` ``"ref"`` or
+    ``"state"``; ``seq`` and ``step`` are the message's (``Reference.step``, or the last step of a
+    `StateBatch`, ``step0 + n - 1``). ``fate``: ``"dropped"`` (never comes), ``"corrupted"`` (comes,
+    fails validation), ``"delayed"`` (comes once the sender reaches ``release_step``; -1 otherwise).
+    A receiver treats a note as satisfying a lockstep wait; a delayed message is waited for at
+    ``release_step``.
+    """
+
+    key: str
+    uav: int
+    kind: str
+    seq: int
+    step: int
+    fate: str
+    release_step: int = -1
+
+    def __post_init__(self) -> None:
+        from common.protocol import _str, uav_id_from_key
+
+        if not isinstance(self.key, str) or not 1 <= len(self.key) <= MAX_KEY:
+            raise ProtocolError(f"must be a key of 1..{MAX_KEY} characters", "key")
+        _set(self, "uav", _int("uav", self.uav, 1, MAX_UAV))
+        if uav_id_from_key(self.key) != self.uav:
+            raise ProtocolError(f"key {self.key[:80]!r} is not a key of UAV {self.uav}", "key")
+        _set(self, "kind", _str("kind", self.kind, ("ref", "state")))
+        if not self.key.endswith("/" + self.kind):
+            raise ProtocolError(f"key must end with /{self.kind}", "key")
+        _set(self, "seq", _int("seq", self.seq, 0))
+        _set(self, "step", _int("step", self.step, 0))
+        _set(self, "fate", _str("fate", self.fate, FATES))
+        _set(self, "release_step", _int("release_step", self.release_step, -1))
+        if (self.fate == "delayed") != (self.release_step >= 0):
+            raise ProtocolError("must be >= 0 exactly when fate is 'delayed'", "release_step")
+        if self.fate == "delayed" and self.release_step < self.step:
+            raise ProtocolError(f"must be >= step {self.step} (got {self.release_step})", "release_step")
+
+    def encode(self) -> bytes:
+        return _pack({"v": SCHEMA_VERSION, "k": "fate", "key": self.key, "uav": self.uav, "kind": self.kind,
+                      "seq": self.seq, "step": self.step, "fate": self.fate, "release_step": self.release_step})
+
+
+def decode_fate(payload: bytes) -> FateNote:
+    """Decode a `FateNote`."""
+    m = _unpack(payload, "fate", ("key", "uav", "kind", "seq", "step", "fate", "release_step"))
+    return FateNote(key=m["key"], uav=m["uav"], kind=m["kind"], seq=m["seq"], step=m["step"], fate=m["fate"],
+                    release_step=m["release_step"])
