@@ -540,6 +540,10 @@ class Tick(_Message):
     ``need_refs[uav]`` is the reference seq edge ``uav`` must hold before stepping ``step0``;
     ``need_states[uav]`` the state seq the cloud must hold first (-1: nothing needed). Making
     every dependency explicit keeps a run deterministic whatever the arrival order.
+
+    Membership, as the clock saw it from liveliness when it issued the tick (so every service
+    changes it at the same step): ``active`` lists the UAVs in the fleet (empty: all), and
+    ``cloud_up`` says whether the cloud serves this tick (when False no edge waits for it).
     """
 
     seq: int
@@ -548,6 +552,8 @@ class Tick(_Message):
     need_refs: Mapping[int, int] = dc_field(default_factory=dict)
     need_states: Mapping[int, int] = dc_field(default_factory=dict)
     stop: bool = False
+    active: tuple[int, ...] = ()
+    cloud_up: bool = True
 
     def __post_init__(self) -> None:
         _set(self, "seq", _int("seq", self.seq, 0))
@@ -558,6 +564,12 @@ class Tick(_Message):
         if not isinstance(self.stop, bool | np.bool_):
             raise ProtocolError(f"must be a bool (got {type(self.stop).__name__})", "stop")
         _set(self, "stop", bool(self.stop))
+        if not isinstance(self.cloud_up, bool | np.bool_):
+            raise ProtocolError(f"must be a bool (got {type(self.cloud_up).__name__})", "cloud_up")
+        _set(self, "cloud_up", bool(self.cloud_up))
+        if not isinstance(self.active, list | tuple):
+            raise ProtocolError(f"must be a list of UAV ids (got {type(self.active).__name__})", "active")
+        _set(self, "active", tuple(sorted({_int("active", u, 1, MAX_UAV) for u in self.active})))
 
     def encode(self) -> bytes:
         return _pack(
@@ -570,15 +582,18 @@ class Tick(_Message):
                 "need_refs": dict(self.need_refs),
                 "need_states": dict(self.need_states),
                 "stop": self.stop,
+                "active": list(self.active),
+                "cloud_up": self.cloud_up,
             }
         )
 
 
 def decode_tick(payload: bytes) -> Tick:
     """Decode a `Tick`."""
-    m = _unpack(payload, "tick", ("seq", "step0", "n", "need_refs", "need_states", "stop"))
+    m = _unpack(payload, "tick", ("seq", "step0", "n", "need_refs", "need_states", "stop"), ("active", "cloud_up"))
     return Tick(
-        seq=m["seq"], step0=m["step0"], n=m["n"], need_refs=m["need_refs"], need_states=m["need_states"], stop=m["stop"]
+        seq=m["seq"], step0=m["step0"], n=m["n"], need_refs=m["need_refs"], need_states=m["need_states"],
+        stop=m["stop"], active=m.get("active", ()), cloud_up=m.get("cloud_up", True),
     )
 
 

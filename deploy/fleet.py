@@ -4,8 +4,9 @@ The launcher (this process) starts every service as its own OS process (``subpro
 fork), waits for their liveliness tokens, then acts as the lockstep clock and the recorder:
 
 - clock: one `Tick` per batch of `common.clock.batch_plan`; tick ``j`` names the state batch
-  ``j-1`` of every edge, which the cloud must hold before it re-anchors its twins; the next tick
-  goes out only when every edge's telemetry for tick ``j`` is in;
+  ``j-1`` of every edge, which the cloud must hold before it re-anchors its twins, and an edge
+  steps tick ``j`` only with the cloud's manifest of tick ``j``; so the clock may run up to
+  ``TICK_WINDOW`` ticks ahead of the slowest edge without changing a single number;
 - recorder: subscribes to the control link (``uav/*/ref``, ``uav/*/state``) to count messages and
   payload bytes, and to the edges' flight logs and the cloud's record, and fills the same
   `FlightRecord` the sim fills.
@@ -40,6 +41,7 @@ from deploy.sim import LinkCounters, SimResult
 
 START_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
+TICK_WINDOW = 8  # ticks the clock may send ahead of the slowest edge
 
 
 class FleetError(RuntimeError):
@@ -257,9 +259,17 @@ def run_fleet(
         t1 = time.perf_counter()
         batches = batch_plan(scenario.schedule, scenario.steps)
         ids = scenario.uav_ids
+        sent = 0
         for j, (k0, n) in enumerate(batches):
-            need = {u: j - 1 for u in ids} if j > 0 else {}
-            transport.put(protocol.tick_key(fleet), protocol.Tick(seq=j, step0=k0, n=n, need_states=need).encode())
+            # ticks run ahead of the fleet by a window: the services' explicit waits (the cloud on
+            # the telemetry a tick names, an edge on the cloud's manifest) keep the run
+            # deterministic, and the clock is off the critical path
+            while sent < len(batches) and sent < j + TICK_WINDOW:
+                s0, sn = batches[sent]
+                need = {u: sent - 1 for u in ids} if sent > 0 else {}
+                transport.put(protocol.tick_key(fleet),
+                              protocol.Tick(seq=sent, step0=s0, n=sn, need_states=need).encode())
+                sent += 1
             recorder.wait(lambda j=j: all(j in rec.state_seen[u] for u in ids),
                           STEP_TIMEOUT_S, procs, f"tick {j} (steps {k0}..{k0 + n - 1})")
             recorder.steps_done = k0 + n
