@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from cloud_service.core import CloudCore
-from common import harness, protocol
+from common import auth, harness, protocol
 from common.protocol import DecodeStats, Reference, StateBatch
 from common.scenario import Scenario, dumps
 from common.transport import Transport
@@ -35,11 +35,13 @@ WAIT_S = 10.0  # longest wait for telemetry a tick names (then the twin runs on 
 class CloudService:
     """The cloud on the wire. Construct, then `run_lockstep` (blocks)."""
 
-    def __init__(self, transport: Transport, scenario: Scenario, fleet: str = "default", sender: str = "cloud"):
+    def __init__(self, transport: Transport, scenario: Scenario, fleet: str = "default", sender: str = "cloud",
+                 fleet_key: bytes | None = None):
         self.t = transport
         self.scenario = scenario
         self.fleet = fleet
         self.sender = sender
+        self.fleet_key = fleet_key  # set: every reference carries an HMAC (common.auth) the edges check
         self.core = CloudCore(scenario)
         self.stats = DecodeStats()
         self._cond = threading.Condition()
@@ -121,6 +123,8 @@ class CloudService:
             twin_p[j + 1], twin_v[j + 1] = core.twin.p, core.twin.v
             for i in np.flatnonzero(cs.send):
                 ref = Reference(uav=int(i) + 1, step=k, seq=core.take_ref_seq(int(i)), u=cs.u[i], sender=self.sender)
+                if self.fleet_key is not None:
+                    ref = auth.sign(ref, self.fleet_key)
                 self.t.put(protocol.ref_key(self.fleet, int(i) + 1), ref.encode())
                 ref_steps.setdefault(int(i) + 1, []).append(k)
         self.t.put(harness.manifest_key(self.fleet),

@@ -145,6 +145,40 @@ def _insert(config: Any, key: str, value: Any) -> None:
     config.insert_json5(key, json.dumps(value))
 
 
+def _security(config: Any, *, user: str | None, password: str | None, credentials_file: str | None,
+              tls_root_ca: str | None, tls_cert: str | None, tls_key: str | None, mtls: bool | None,
+              side: str, access_control: Mapping[str, Any] | None = None) -> None:
+    """Insert user/password auth, TLS file paths (``side`` "listen" or "connect") and ACL into ``config``.
+
+    Zenoh 1.10 key names (DESIGN.md): ``transport/auth/usrpwd/{user,password,dictionary_file}``,
+    ``transport/link/tls/{root_ca_certificate, <side>_certificate, <side>_private_key, enable_mtls}``.
+    """
+    if (user is None) != (password is None):
+        raise ValueError("user and password go together")
+    if user is not None:
+        _insert(config, "transport/auth/usrpwd/user", user)
+        _insert(config, "transport/auth/usrpwd/password", password)
+    if credentials_file is not None:
+        _insert(config, "transport/auth/usrpwd/dictionary_file", str(credentials_file))
+    if (tls_cert is None) != (tls_key is None):
+        raise ValueError("tls_cert and tls_key go together")
+    if tls_root_ca is not None:
+        _insert(config, "transport/link/tls/root_ca_certificate", str(tls_root_ca))
+    if tls_cert is not None:
+        _insert(config, f"transport/link/tls/{side}_certificate", str(tls_cert))
+        _insert(config, f"transport/link/tls/{side}_private_key", str(tls_key))
+    if mtls is not None:
+        _insert(config, "transport/link/tls/enable_mtls", bool(mtls))
+    if access_control is not None:
+        _insert(config, "access_control", dict(access_control))
+
+
+def _base_config(config_file: str | None) -> Any:
+    import zenoh
+
+    return zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+
+
 def zenoh_client_config(
     connect: Iterable[str],
     *,
@@ -153,22 +187,35 @@ def zenoh_client_config(
     retry_init_ms: int = 100,
     retry_max_ms: int = 500,
     extra: Mapping[str, Any] | None = None,
+    config_file: str | None = None,
+    user: str | None = None,
+    password: str | None = None,
+    tls_root_ca: str | None = None,
+    tls_cert: str | None = None,
+    tls_key: str | None = None,
 ) -> Any:
     """A client-mode `zenoh.Config` connecting to the routers ``connect`` (e.g. ``tcp/127.0.0.1:7447``).
+
+    Security (issue 6, see deploy/README.md): ``config_file`` is a client json5 to start from
+    (deploy/zenoh/*.json5, or one `neurotwin certs` wrote); ``connect`` then replaces its endpoints
+    only if not empty. ``user``/``password`` authenticate to a router with usrpwd auth;
+    ``tls_root_ca`` verifies a ``tls/...`` router, ``tls_cert``/``tls_key`` are this client's
+    certificate for mutual TLS.
 
     ``connect_timeout_ms=-1`` makes ``open`` wait for a router instead of failing; reconnect
     retries start at ``retry_init_ms`` and back off to ``retry_max_ms``; ``lease_ms`` bounds how
     long a frozen process keeps its liveliness tokens (Zenoh default 10 s). Multicast scouting
     is off, so nothing but the given endpoints is touched. ``extra`` maps config paths to values.
     """
-    import zenoh
-
     endpoints = list(connect)
-    if not endpoints:
+    if not endpoints and not config_file:
         raise ValueError("zenoh_client_config: need at least one router endpoint to connect to")
-    config = zenoh.Config()
+    config = _base_config(config_file)
     _insert(config, "mode", "client")
-    _insert(config, "connect/endpoints", endpoints)
+    if endpoints:
+        _insert(config, "connect/endpoints", endpoints)
+    elif not json.loads(config.get_json("connect/endpoints") or "[]"):
+        raise ValueError(f"zenoh_client_config: {config_file} names no connect/endpoints and none were given")
     _insert(config, "connect/timeout_ms", int(connect_timeout_ms))
     _insert(
         config,
@@ -179,6 +226,8 @@ def zenoh_client_config(
     _insert(config, "scouting/gossip/enabled", False)
     if lease_ms is not None:
         _insert(config, "transport/link/tx/lease", int(lease_ms))
+    _security(config, user=user, password=password, credentials_file=None, tls_root_ca=tls_root_ca,
+              tls_cert=tls_cert, tls_key=tls_key, mtls=None, side="connect")
     for k, v in (extra or {}).items():
         _insert(config, k, v)
     return config
@@ -190,17 +239,31 @@ def zenoh_router_config(
     connect: Iterable[str] = (),
     lease_ms: int | None = None,
     extra: Mapping[str, Any] | None = None,
+    config_file: str | None = None,
+    credentials_file: str | None = None,
+    tls_root_ca: str | None = None,
+    tls_cert: str | None = None,
+    tls_key: str | None = None,
+    mtls: bool | None = None,
+    access_control: Mapping[str, Any] | None = None,
 ) -> Any:
     """A router-mode `zenoh.Config` listening only on ``listen``, optionally peering with routers
-    ``connect`` (multi-host). Multicast scouting is off."""
-    import zenoh
+    ``connect`` (multi-host). Multicast scouting is off.
 
+    Security (issue 6, see deploy/README.md): ``config_file`` is a router json5 to start from
+    (deploy/zenoh/router.json5: access control, usrpwd, mutual TLS); ``listen`` then replaces its
+    endpoints only if not empty. ``credentials_file`` is the usrpwd dictionary (``user:password``
+    lines); ``tls_cert``/``tls_key`` the router's certificate for ``tls/...`` endpoints;
+    ``mtls=True`` demands a client certificate signed by ``tls_root_ca``; ``access_control`` is
+    Zenoh's ACL section (`deploy.certs.access_control`).
+    """
     listen = list(listen)
-    if not listen:
+    if not listen and not config_file:
         raise ValueError("zenoh_router_config: need at least one listen endpoint")
-    config = zenoh.Config()
+    config = _base_config(config_file)
     _insert(config, "mode", "router")
-    _insert(config, "listen/endpoints", listen)
+    if listen:
+        _insert(config, "listen/endpoints", listen)
     connect = list(connect)
     if connect:
         _insert(config, "connect/endpoints", connect)
@@ -208,6 +271,8 @@ def zenoh_router_config(
     _insert(config, "scouting/multicast/enabled", False)
     if lease_ms is not None:
         _insert(config, "transport/link/tx/lease", int(lease_ms))
+    _security(config, user=None, password=None, credentials_file=credentials_file, tls_root_ca=tls_root_ca,
+              tls_cert=tls_cert, tls_key=tls_key, mtls=mtls, side="listen", access_control=access_control)
     for k, v in (extra or {}).items():
         _insert(config, k, v)
     return config

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import harness, protocol
+from common import auth, harness, protocol
 from common.clock import batch_plan
 from common.protocol import DecodeStats
 from common.records import MODE_CODES, FlightRecord
@@ -244,8 +244,11 @@ def run_fleet(
             procs.start("router", python_argv("deploy.router", "--listen", endpoint))
         else:
             endpoint = connect
+        key_file = run_dir / "fleet.key"  # a fresh fleet key per run (mode 0600): the cloud signs, edges verify
+        key_file.unlink(missing_ok=True)
+        auth.write_key_file(key_file)
         common_args = ["--connect", endpoint, "--fleet", fleet, "--scenario-file", str(scenario_path),
-                       "--log-level", log_level]
+                       "--log-level", log_level, "--fleet-key-file", str(key_file)]
         procs.start("cloud", python_argv("deploy.process", "cloud", *common_args))
         for uav in scenario.uav_ids:
             procs.start(f"edge{uav}", python_argv("deploy.process", "edge", "--uav", str(uav), *common_args))

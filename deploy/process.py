@@ -19,7 +19,7 @@ import threading
 
 from common import protocol
 from common.scenario import Scenario, ScenarioError, load_builtin, load_file, loads
-from common.transport import Transport, ZenohTransport
+from common.transport import Transport, ZenohTransport, zenoh_client_config
 
 log = logging.getLogger("neurotwin")
 
@@ -36,9 +36,29 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
-def open_transport(connect: list[str], lease_ms: int | None = None) -> Transport:
-    """The plain Zenoh client transport (the chaos layer wraps this when asked)."""
+def open_transport(connect: list[str], lease_ms: int | None = None, zenoh_config: str | None = None) -> Transport:
+    """The plain Zenoh client transport (the chaos layer wraps this when asked).
+
+    ``zenoh_config``: a client json5 file (credentials, TLS; see deploy/zenoh/) to start from;
+    ``connect`` (if not empty) replaces its endpoints.
+    """
+    if zenoh_config:
+        return ZenohTransport(zenoh_client_config(connect, lease_ms=lease_ms, config_file=zenoh_config))
     return ZenohTransport.connect(connect, lease_ms=lease_ms)
+
+
+def load_fleet_key(path: str | None) -> bytes | None:
+    """The fleet key from ``path`` (or ``$NEUROTWIN_FLEET_KEY_FILE``); None, with a warning, if neither."""
+    import os
+
+    from common.auth import load_key_file
+
+    path = path or os.environ.get("NEUROTWIN_FLEET_KEY_FILE") or None
+    if path is None:
+        log.warning("no --fleet-key-file: control references are NOT authenticated (any publisher that the "
+                    "router lets through can command a UAV)")
+        return None
+    return load_key_file(path)
 
 
 def fetch_scenario(transport: Transport, fleet: str, timeout_s: float = 30.0) -> Scenario:
@@ -64,13 +84,13 @@ def _scenario(name: str | None, path: str | None) -> Scenario | None:
 
 
 def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", stop: threading.Event | None = None,
-                lease_ms: int | None = None) -> int:
+                lease_ms: int | None = None, fleet_key: bytes | None = None, zenoh_config: str | None = None) -> int:
     from cloud_service.service import CloudService
 
     stop = stop or _stop_on_signals()
-    transport = open_transport(connect, lease_ms)
+    transport = open_transport(connect, lease_ms, zenoh_config)
     try:
-        service = CloudService(transport, scenario, fleet)
+        service = CloudService(transport, scenario, fleet, fleet_key=fleet_key)
         log.info("cloud up: fleet %s, scenario %s, %d UAVs", fleet, scenario.name, scenario.n_uavs)
         try:
             service.run_lockstep(stop)
@@ -83,14 +103,15 @@ def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", 
 
 
 def serve_edge(uav: int, connect: list[str], fleet: str = "default", scenario: Scenario | None = None,
-               stop: threading.Event | None = None, lease_ms: int | None = None) -> int:
+               stop: threading.Event | None = None, lease_ms: int | None = None, fleet_key: bytes | None = None,
+               zenoh_config: str | None = None) -> int:
     from edge_agent.service import EdgeService
 
     stop = stop or _stop_on_signals()
-    transport = open_transport(connect, lease_ms)
+    transport = open_transport(connect, lease_ms, zenoh_config)
     try:
         scenario = scenario or fetch_scenario(transport, fleet)
-        service = EdgeService(transport, scenario, uav, fleet)
+        service = EdgeService(transport, scenario, uav, fleet, fleet_key=fleet_key)
         log.info("edge %d up: fleet %s, scenario %s", uav, fleet, scenario.name)
         try:
             service.run_lockstep(stop)
@@ -105,7 +126,12 @@ def serve_edge(uav: int, connect: list[str], fleet: str = "default", scenario: S
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m deploy.process", description="Run one NeuroTwin service.")
     parser.add_argument("role", choices=("cloud", "edge"))
-    parser.add_argument("--connect", action="append", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--connect", action="append", default=[],
+                        help="router endpoint, e.g. tcp/127.0.0.1:7447 (needed unless --zenoh-config names one)")
+    parser.add_argument("--fleet-key-file", default=None,
+                        help="fleet key (hex, mode 0600) to sign (cloud) / verify (edge) every reference; "
+                             "default $NEUROTWIN_FLEET_KEY_FILE, else references are not authenticated")
+    parser.add_argument("--zenoh-config", default=None, help="client json5 (credentials, TLS), see deploy/zenoh/")
     parser.add_argument("--fleet", default="default")
     parser.add_argument("--scenario", default=None)
     parser.add_argument("--scenario-file", default=None)
@@ -117,16 +143,21 @@ def main(argv: list[str] | None = None) -> int:
                         format=f"%(asctime)s {args.role}{args.uav or ''} %(levelname)s %(message)s")
     try:
         protocol.validate_fleet(args.fleet)
+        if not args.connect and not args.zenoh_config:
+            raise ValueError("need --connect ENDPOINT (or a --zenoh-config that names one)")
         scenario = _scenario(args.scenario, args.scenario_file)
+        key = load_fleet_key(args.fleet_key_file)
         if args.role == "cloud":
             if scenario is None:
                 raise ScenarioError("the cloud needs --scenario or --scenario-file")
-            return serve_cloud(scenario, args.connect, args.fleet, lease_ms=args.lease_ms)
+            return serve_cloud(scenario, args.connect, args.fleet, lease_ms=args.lease_ms, fleet_key=key,
+                               zenoh_config=args.zenoh_config)
         if args.uav is None:
             raise ScenarioError("an edge needs --uav ID")
         if scenario is not None and not 1 <= args.uav <= scenario.n_uavs:
             raise ScenarioError(f"--uav {args.uav}: scenario {scenario.name} has UAVs 1..{scenario.n_uavs}")
-        return serve_edge(args.uav, args.connect, args.fleet, scenario, lease_ms=args.lease_ms)
+        return serve_edge(args.uav, args.connect, args.fleet, scenario, lease_ms=args.lease_ms, fleet_key=key,
+                          zenoh_config=args.zenoh_config)
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -136,4 +167,4 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["fetch_scenario", "main", "open_transport", "serve_cloud", "serve_edge"]
+__all__ = ["fetch_scenario", "load_fleet_key", "main", "open_transport", "serve_cloud", "serve_edge"]

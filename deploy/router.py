@@ -9,6 +9,7 @@ on stdout once listening, for launchers that wait for it.
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -25,12 +26,15 @@ def run_router(
     connect: Sequence[str] = (),
     lease_ms: int | None = None,
     on_ready: Callable[[Any], None] | None = None,
+    config_file: str | None = None,
 ) -> None:
     """Run an embedded router on ``listen`` until SIGINT/SIGTERM or ``stop`` is set.
 
     ``connect`` lists other routers to peer with (multi-host). ``on_ready(session)`` is called
     once the router is listening. Signal handlers are installed only in the main thread and
-    restored on return.
+    restored on return. ``config_file`` is a Zenoh router json5 (the same file ``zenohd -c``
+    takes, e.g. deploy/zenoh/router.json5 with access control and TLS); a non-empty ``listen``
+    replaces its listen endpoints.
     """
     stop = stop if stop is not None else threading.Event()
     previous: dict[int, Any] = {}
@@ -38,7 +42,7 @@ def run_router(
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
-        session = open_router(listen, connect=connect, lease_ms=lease_ms)
+        session = open_router(listen, connect=connect, lease_ms=lease_ms, config_file=config_file)
         try:
             if on_ready is not None:
                 on_ready(session)
@@ -51,6 +55,17 @@ def run_router(
             signal.signal(sig, handler)
 
 
+def _listening(config_file: str) -> list[str]:
+    """The listen endpoints a router json5 names (for the ready line)."""
+    import zenoh
+
+    try:
+        endpoints = json.loads(zenoh.Config.from_file(config_file).get_json("listen/endpoints"))
+    except Exception:  # only for the ready line; a bad file fails in run_router with a clear message
+        return []
+    return endpoints.get("router", []) if isinstance(endpoints, dict) else list(endpoints or [])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m deploy.router", description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -58,14 +73,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--connect", action="append", default=[], help="router endpoint to peer with")
     parser.add_argument("--lease-ms", type=int, default=None, help="transport lease (default 10000)")
+    parser.add_argument("--config", default=None,
+                        help="Zenoh router json5 (as for zenohd -c), e.g. deploy/zenoh/router.json5; "
+                             "--listen, if given, replaces its listen endpoints")
     args = parser.parse_args(argv)
-    listen = args.listen or ["tcp/127.0.0.1:7447"]
+    listen = args.listen or ([] if args.config else ["tcp/127.0.0.1:7447"])
 
-    def ready(_session: Any) -> None:
-        print(f"router ready {' '.join(listen)}", flush=True)
+    def ready(session: Any) -> None:
+        shown = listen or _listening(args.config)
+        print(f"router ready {' '.join(shown)}", flush=True)
 
     try:
-        run_router(listen, connect=args.connect, lease_ms=args.lease_ms, on_ready=ready)
+        run_router(listen, connect=args.connect, lease_ms=args.lease_ms, on_ready=ready, config_file=args.config)
     except Exception as e:  # zenoh.ZError on a taken port or bad endpoint
         print(f"router: {e}", file=sys.stderr, flush=True)
         return 1

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cloud_service.core import CloudCore
-from common import protocol
+from common import auth, protocol
 from common.clock import batch_plan
 from common.harness import telemetry_of
 from common.records import MODE_CODES, FlightRecord
@@ -49,7 +49,7 @@ class LinkCounters:
 def baseline_sizes(scenario: Scenario) -> tuple[int, int]:
     """Payload bytes of one reference and one single-step state message (continuous streaming)."""
     ref = protocol.Reference(uav=scenario.n_uavs, step=scenario.steps, seq=scenario.steps,
-                             u=np.zeros(3), sender="cloud").encode()
+                             u=np.zeros(3), sender="cloud", mac=bytes(auth.MAC_BYTES)).encode()  # signed, as sent
     state = protocol.StateBatch(uav=scenario.n_uavs, seq=scenario.steps, step0=scenario.steps, n=1,
                                 p=np.zeros((2, 3)), v=np.zeros((2, 3)), u_hat=np.zeros((1, 3)),
                                 spikes=np.zeros(1, dtype=np.int64), weight_updates=0, mode="track",
@@ -69,9 +69,15 @@ class SimResult:
     timings: dict[str, float]
 
 
-def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | None = None) -> SimResult:
-    """Run the whole scenario in-process. ``on_batch(steps_done, record)`` is called after each batch."""
+def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | None = None, *,
+            sign: bool = True) -> SimResult:
+    """Run the whole scenario in-process. ``on_batch(steps_done, record)`` is called after each batch.
+
+    ``sign``: references carry an HMAC under a fresh key (common.auth), as `neurotwin fleet up`'s do,
+    so the sim's and the fleet's byte counts are the same.
+    """
     t0 = time.perf_counter()
+    fleet_key = auth.new_key() if sign else None
     n, steps, dt = scenario.n_uavs, scenario.steps, scenario.dt
     cloud = CloudCore(scenario)
     p0 = scenario.start_positions()
@@ -101,11 +107,13 @@ def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | 
             for i, edge in enumerate(edges):
                 u_ref = None
                 if cs.send[i]:
-                    payload = protocol.Reference(uav=i + 1, step=k, seq=cloud.take_ref_seq(i), u=cs.u[i],
-                                                 sender="cloud").encode()
+                    ref = protocol.Reference(uav=i + 1, step=k, seq=cloud.take_ref_seq(i), u=cs.u[i], sender="cloud")
+                    payload = (auth.sign(ref, fleet_key) if fleet_key is not None else ref).encode()
                     counters.ref_msgs[i] += 1
                     counters.ref_bytes[i] += len(payload)
                     ref = protocol.decode_reference(payload)
+                    if fleet_key is not None and not auth.verify(ref, fleet_key):  # pragma: no cover
+                        raise AssertionError("sim: a reference failed its own MAC")
                     last_ref_seq[i] = ref.seq
                     u_ref = ref.u
                 es = edge.step(u_ref)

@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common import harness, protocol
+from common import auth, harness, protocol
 from common.protocol import DecodeStats, Reference, StateBatch
 from common.records import MODE_CODES
 from common.scenario import Scenario
@@ -39,7 +39,7 @@ class EdgeService:
     """One UAV on the wire. Construct, then `run_lockstep` (blocks) or `run_realtime`."""
 
     def __init__(self, transport: Transport, scenario: Scenario, uav_id: int, fleet: str = "default",
-                 core: EdgeCore | None = None):
+                 core: EdgeCore | None = None, fleet_key: bytes | None = None):
         if not 1 <= uav_id <= scenario.n_uavs:
             raise ValueError(f"--uav {uav_id}: the scenario has UAVs 1..{scenario.n_uavs}")
         self.t = transport
@@ -48,6 +48,8 @@ class EdgeService:
         self.fleet = fleet
         self.core = core or EdgeCore(scenario, uav_id, scenario.start_positions()[uav_id - 1])
         self.stats = DecodeStats()
+        self.fleet_key = fleet_key  # None: references are not authenticated (no MAC/replay check)
+        self._replay = auth.ReplayGuard()
         self._cond = threading.Condition()
         self._refs: dict[int, Reference] = {}  # step -> reference
         self._manifests: dict[int, harness.CloudManifest] = {}
@@ -80,6 +82,16 @@ class EdgeService:
         if ref is None:
             log.warning("uav %d: rejected reference: %s", self.uav, self.stats.last_error)
             return
+        if self.fleet_key is not None:  # common.auth: only the cloud's signed, fresh references command us
+            if not auth.verify(ref, self.fleet_key):
+                self.stats.reject(protocol.ProtocolError("missing or invalid HMAC (forged?)", "mac"))
+                log.warning("uav %d: rejected reference seq %d step %d: bad MAC", self.uav, ref.seq, ref.step)
+                return
+            why = self._replay.check(ref.seq, ref.step)
+            if why is not None:
+                self.stats.reject(protocol.ProtocolError(why, "replay"))
+                log.warning("uav %d: rejected reference: %s", self.uav, why)
+                return
         with self._cond:
             if ref.step < self._step:
                 self.stats.reject(protocol.ProtocolError("reference for a past step", "step"))
