@@ -1,5 +1,10 @@
 """The cloud's algorithmic core, stepped explicitly: formation plan, virtual twin, control law
 (eq. 7-10) and reference schedule. No I/O: the cloud service and the in-process sim both drive it.
+
+Membership: the core controls the UAVs in ``active`` only. A UAV that leaves (its edge vanished)
+is dropped from the control law and the CVT is re-planned for the rest (`FormationPlan.replan`);
+its twin is frozen where it was. A UAV that comes back is re-anchored to its telemetry and taken
+back into the CVT.
 """
 
 from __future__ import annotations
@@ -17,8 +22,8 @@ from common.scenario import Scenario
 
 @dataclass(frozen=True)
 class CloudStep:
-    """What one cloud step produced: the control ``u`` (n, 3) of every twin, the targets it steered
-    to, and which UAVs are sent their reference this step."""
+    """What one cloud step produced: the control ``u`` (n, 3) of every twin (zero for inactive
+    UAVs), the targets it steered to, and which UAVs are sent their reference this step."""
 
     step: int
     u: np.ndarray
@@ -35,14 +40,35 @@ class CloudCore:
         self.twin = VirtualTwin(scenario.start_positions())
         self.schedule = ReferenceSchedule(scenario.schedule, scenario.n_uavs)
         self.next_ref_seq = np.zeros(scenario.n_uavs, dtype=np.int64)
+        self.active = np.ones(scenario.n_uavs, dtype=bool)
+        self.replans = 0
+
+    def set_active(self, active: np.ndarray, step: int) -> bool:
+        """Change the controlled set; re-plan the CVT when it changed. Returns True on a re-plan."""
+        active = np.asarray(active, dtype=bool)
+        if np.array_equal(active, self.active):
+            return False
+        left = self.active & ~active
+        self.twin.v[left] = 0.0  # a UAV that left is frozen where it was last seen
+        self.active = active.copy()
+        self.plan = self.plan.replan(self.twin.p, active, self.scenario, t=step * self.scenario.dt)
+        self.replans += 1
+        return True
 
     def step(self, step: int) -> CloudStep:
-        """Compute eq. 10 for every twin at ``step``, choose the references to send, advance the twin."""
+        """Compute eq. 10 for every active twin at ``step``, choose the references, advance the twin."""
         sc = self.scenario
         t = step * sc.dt
         targets = self.plan.targets(t)
-        u = control_law(self.twin.p, self.twin.v, targets, self.plan.velocity(t), sc.control, sc.obstacles)
-        send = self.schedule.select(step, u)
+        v_ref = self.plan.velocity(t)
+        if self.active.all():
+            u = control_law(self.twin.p, self.twin.v, targets, v_ref, sc.control, sc.obstacles)
+        else:
+            u = np.zeros_like(self.twin.p)
+            a = self.active
+            if a.any():
+                u[a] = control_law(self.twin.p[a], self.twin.v[a], targets[a], v_ref, sc.control, sc.obstacles)
+        send = self.schedule.select(step, u, self.active)
         self.twin.step(u, sc.dt)
         return CloudStep(step=step, u=u, targets=targets, send=send)
 

@@ -38,14 +38,17 @@ class ReferenceSchedule:
         self._last_u = np.full((n_uavs, 3), np.nan)
         self._last_step = np.full(n_uavs, -(10**9), dtype=np.int64)
 
-    def select(self, step: int, u: np.ndarray) -> np.ndarray:
-        """Boolean mask (n,) of the UAVs that get ``u[i]`` sent at ``step``; records the sends."""
+    def select(self, step: int, u: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+        """Boolean mask (n,) of the UAVs that get ``u[i]`` sent at ``step`` (only ``allowed`` ones);
+        records the sends."""
         if self.schedule.kind in ("paper", "periodic"):
             mask = np.full(self.n, is_fixed_send_step(self.schedule, step))
         else:
             delta = np.linalg.norm(u - self._last_u, axis=1)
             stale = (step - self._last_step) >= self.schedule.max_silence
             mask = ~(delta <= self.schedule.threshold) | stale  # NaN (never sent) -> send
+        if allowed is not None:
+            mask &= allowed
         self._last_u[mask] = u[mask]
         self._last_step[mask] = step
         return mask

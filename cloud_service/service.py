@@ -9,6 +9,13 @@ Lockstep, per tick ``(seq, step0, n, need_states)``: wait until it holds the edg
 tick names (an edge that is gone is not waited for), re-anchor the twins to it (twin sync), step
 the batch, publish the references, then the batch manifest (for the edges). The per-step cloud
 record (for the recorder) goes out in chunks of ``RECORD_CHUNK_STEPS`` steps and at the stop tick.
+
+Membership comes with the tick (the clock's liveliness view, so it changes at the same step in
+every service): a UAV whose edge is gone is dropped and the CVT re-planned for the rest; one that
+comes back is re-anchored to its telemetry and taken back in. A chaos fate note on telemetry ends
+the wait for it (the twin runs open loop that batch). A cloud started mid-run resumes from the
+edges' telemetry (twins re-anchored, reference seqs continued). A re-sent tick makes the cloud
+re-send what it published for it.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ import logging
 import queue
 import threading
 import time
+from collections import OrderedDict
 
 import numpy as np
 
@@ -30,6 +38,7 @@ log = logging.getLogger("neurotwin.cloud")
 
 RECORD_CHUNK_STEPS = 250  # cloud-record chunk size (harness traffic, sent to the recorder)
 WAIT_S = 10.0  # longest wait for telemetry a tick names (then the twin runs on without it)
+CACHE_TICKS = 16  # ticks whose output is kept for re-sending
 
 
 class CloudService:
@@ -49,10 +58,15 @@ class CloudService:
         self._alive: set[int] = set()
         self._ticks: queue.Queue[protocol.Tick] = queue.Queue()
         self._record: list[tuple] = []  # batches not yet sent to the recorder
+        self._state_fates: dict[tuple[int, int], harness.FateNote] = {}
+        self._last_tick = -1
+        self._out: list[tuple[str, bytes]] = []
+        self._cache: OrderedDict[int, list[tuple[str, bytes]]] = OrderedDict()  # tick -> what we put
         self._scenario_bytes = dumps(scenario).encode("utf-8")
         self._subs = [
             transport.subscribe(protocol.states_wildcard(fleet), self._on_state),
             transport.subscribe(protocol.tick_key(fleet), self._on_tick),
+            transport.subscribe(harness.fate_key(fleet), self._on_fate),
             transport.watch_liveliness(protocol.uav_alive_wildcard(fleet), self._on_edge),
             transport.declare_queryable(protocol.scenario_key(fleet), lambda key: self._scenario_bytes),
         ]
@@ -90,8 +104,39 @@ class CloudService:
 
     # ------------------------------------------------------------------ stepping
 
+    def _on_fate(self, key: str, payload: bytes) -> None:
+        note = self.stats.decode(harness.decode_fate, payload)
+        if note is not None and note.kind == "state":
+            with self._cond:
+                self._state_fates[(note.uav, note.seq)] = note
+                self._cond.notify_all()
+
     def _have(self, uav: int, seq: int) -> bool:
-        return seq < 0 or seq in self._states.get(uav, {}) or uav not in self._alive
+        """The telemetry ``seq`` of ``uav`` is here, or its fate note, or the UAV is gone."""
+        return (seq < 0 or seq in self._states.get(uav, {}) or (uav, seq) in self._state_fates
+                or uav not in self._alive)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        self._out.append((key, payload))
+        self.t.put(key, payload)
+
+    def handle_tick(self, tick: protocol.Tick) -> bool:
+        """Process one tick; returns False at the stop tick. A re-sent tick re-sends our output."""
+        if tick.seq <= self._last_tick:
+            for key, payload in self._cache.get(tick.seq, ()):
+                self.t.put(key, payload)
+            return True
+        if tick.stop:
+            self._last_tick = tick.seq
+            self.flush_record()
+            return False
+        self._out = []
+        self.step_batch(tick)
+        self._cache[tick.seq] = self._out
+        while len(self._cache) > CACHE_TICKS:
+            self._cache.popitem(last=False)
+        self._last_tick = tick.seq
+        return True
 
     def step_batch(self, tick: protocol.Tick) -> None:
         sc, core = self.scenario, self.core
@@ -104,10 +149,22 @@ class CloudService:
                     break
                 self._cond.wait(min(left, 0.5))
             reports = {u: self._states.get(u, {}).get(s) for u, s in tick.need_states.items()}
-        if sc.twin.sync:
-            for uav, batch in reports.items():
-                if batch is not None:
-                    core.twin.reanchor(uav - 1, batch.p[-1], batch.v[-1])
+            noted = {u for u, s in tick.need_states.items() if (u, s) in self._state_fates}
+        resuming = self._last_tick < 0 and tick.step0 > 0
+        members = set(tick.active) if tick.active else set(sc.uav_ids)
+        # from the second tick on: the UAVs that stepped the previous tick (telemetry here or lost on the way)
+        controlled = members if tick.step0 == 0 else {u for u in members if reports.get(u) is not None or u in noted}
+        for uav, batch in reports.items():
+            if batch is None:
+                continue
+            rejoining = uav in controlled and not core.active[uav - 1]
+            if sc.twin.sync or resuming or rejoining:
+                core.twin.reanchor(uav - 1, batch.p[-1], batch.v[-1])
+            if resuming:  # continue the edges' reference sequence numbers (replay protection)
+                core.next_ref_seq[uav - 1] = max(core.next_ref_seq[uav - 1], batch.ref_seq + 1)
+        mask = np.array([u in controlled for u in sc.uav_ids])
+        if core.set_active(mask, tick.step0):
+            log.warning("tick %d: fleet is now %s, CVT re-planned", tick.seq, sorted(controlled))
         n, N = tick.n, sc.n_uavs
         u = np.empty((n, N, 3))
         targets = np.empty((n, N, 3))
@@ -125,10 +182,10 @@ class CloudService:
                 ref = Reference(uav=int(i) + 1, step=k, seq=core.take_ref_seq(int(i)), u=cs.u[i], sender=self.sender)
                 if self.fleet_key is not None:
                     ref = auth.sign(ref, self.fleet_key)
-                self.t.put(protocol.ref_key(self.fleet, int(i) + 1), ref.encode())
+                self._put(protocol.ref_key(self.fleet, int(i) + 1), ref.encode())
                 ref_steps.setdefault(int(i) + 1, []).append(k)
-        self.t.put(harness.manifest_key(self.fleet),
-                   harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=n, ref_steps=ref_steps).encode())
+        self._put(harness.manifest_key(self.fleet),
+                  harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=n, ref_steps=ref_steps).encode())
         self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent))
         if sum(r[2] for r in self._record) >= RECORD_CHUNK_STEPS:
             self.flush_record()
@@ -154,10 +211,8 @@ class CloudService:
                 tick = self._ticks.get(timeout=0.2)
             except queue.Empty:
                 continue
-            if tick.stop:
-                self.flush_record()
+            if not self.handle_tick(tick):
                 return
-            self.step_batch(tick)
 
     def close(self) -> None:
         for sub in self._subs:

@@ -4,12 +4,18 @@ It subscribes to its own ``uav/<id>/ref``, publishes ``uav/<id>/state`` telemetr
 liveliness token ``uav/<id>/alive`` and, in lockstep, follows the clock's ticks on ``sim/tick``.
 Every payload is validated; an invalid one is counted and logged, never raised in a callback.
 
-Lockstep, per tick ``(seq, step0, n)``: wait for the cloud's manifest of that tick (which steps
-carry a reference for this UAV) and for those references, step the batch, publish one
-telemetry `StateBatch` on the control link (the last step of the batch; it is also the
-acknowledgement). The full per-step flight log goes to ``sim/edge/<id>/log`` in chunks of
-``LOG_CHUNK_STEPS`` steps and at the stop tick. If the cloud is gone (its liveliness token vanished)
-the edge does not wait for it: it steps on its SNN alone (``hold``, later ``failsafe``).
+Lockstep, per tick ``(seq, step0, n)``: unless the tick says the cloud is down, wait for the
+cloud's manifest of that tick (which steps carry a reference for this UAV) and for those
+references -- a chaos fate note (`common.harness.FateNote`) on a reference also ends the wait; a
+*delayed* reference is waited for, and applied, at its release step -- then step the batch and
+publish one telemetry `StateBatch` on the control link (the last step of the batch, with the
+tick's seq; it is also the acknowledgement). The full per-step flight log goes to
+``sim/edge/<id>/log`` in chunks of ``LOG_CHUNK_STEPS`` steps and at the stop tick.
+
+Resilience: a tick seen again (the clock re-sends ticks after a loss) makes the edge re-send its
+telemetry for it; when the cloud's token (re)appears the edge re-sends its latest telemetry (a
+restarted cloud resumes from it); with a checkpoint path the edge saves its SNN and plant state
+atomically every ``CHECKPOINT_EVERY`` steps and a restarted edge resumes from it.
 """
 
 from __future__ import annotations
@@ -18,7 +24,9 @@ import logging
 import queue
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -28,18 +36,21 @@ from common.records import MODE_CODES
 from common.scenario import Scenario
 from common.transport import Transport
 from edge_agent.agent import EdgeCore
+from edge_agent.checkpoint import load_checkpoint, save_checkpoint
 
 log = logging.getLogger("neurotwin.edge")
 
 LOG_CHUNK_STEPS = 250  # flight-log chunk size (harness traffic, sent to the recorder)
+CHECKPOINT_EVERY = 100  # steps between checkpoints
 WAIT_S = 10.0  # longest wait for a message the harness says must come (then step without it)
+CACHE_TICKS = 16  # telemetry kept for re-sending
 
 
 class EdgeService:
-    """One UAV on the wire. Construct, then `run_lockstep` (blocks) or `run_realtime`."""
+    """One UAV on the wire. Construct, then `run_lockstep` (blocks)."""
 
     def __init__(self, transport: Transport, scenario: Scenario, uav_id: int, fleet: str = "default",
-                 core: EdgeCore | None = None, fleet_key: bytes | None = None):
+                 core: EdgeCore | None = None, checkpoint: Path | None = None, fleet_key: bytes | None = None):
         if not 1 <= uav_id <= scenario.n_uavs:
             raise ValueError(f"--uav {uav_id}: the scenario has UAVs 1..{scenario.n_uavs}")
         self.t = transport
@@ -47,16 +58,23 @@ class EdgeService:
         self.uav = uav_id
         self.fleet = fleet
         self.core = core or EdgeCore(scenario, uav_id, scenario.start_positions()[uav_id - 1])
+        self.checkpoint = checkpoint
+        self.resumed_from: int | None = None
         self.stats = DecodeStats()
         self.fleet_key = fleet_key  # None: references are not authenticated (no MAC/replay check)
         self._replay = auth.ReplayGuard()
+        self._refused: set[int] = set()  # seqs of authentic references refused as replays (settles waits)
         self._cond = threading.Condition()
-        self._refs: dict[int, Reference] = {}  # step -> reference
+        self._refs: dict[int, Reference] = {}  # step -> on-time reference
+        self._late: dict[int, Reference] = {}  # seq -> reference that arrived after its step
+        self._fates: dict[int, harness.FateNote] = {}  # ref seq -> fate note
+        self._fate_steps: dict[int, harness.FateNote] = {}  # ref step -> fate note
         self._manifests: dict[int, harness.CloudManifest] = {}
         self._ticks: queue.Queue[protocol.Tick] = queue.Queue()
         self._cloud_gone = False  # set when the cloud's token vanishes (not before it was first seen)
         self._last_ref_seq = -1
-        self._state_seq = 0
+        self._last_tick = -1
+        self._tele: OrderedDict[int, bytes] = OrderedDict()  # tick seq -> telemetry payload
         self._step = 0
         steps = scenario.steps
         self._log_p = np.zeros((steps + 1, 3))
@@ -67,10 +85,16 @@ class EdgeService:
         self._log_seq = 0
         self._raster_steps: list[np.ndarray] = []
         self._raster_neurons: list[np.ndarray] = []
+        if checkpoint is not None and Path(checkpoint).exists():
+            info = load_checkpoint(checkpoint, self.core)
+            self.resumed_from = info["step"]
+            self._last_ref_seq = info["last_ref_seq"]
+            log.warning("uav %d: resumed from checkpoint of step %d", uav_id, info["step"])
         self._subs = [
             transport.subscribe(protocol.ref_key(fleet, uav_id), self._on_ref),
             transport.subscribe(protocol.tick_key(fleet), self._on_tick),
             transport.subscribe(harness.manifest_key(fleet), self._on_manifest),
+            transport.subscribe(harness.fate_key(fleet), self._on_fate),
             transport.watch_liveliness(protocol.cloud_alive_key(fleet), self._on_cloud),
         ]
         self._token = transport.declare_token(protocol.uav_alive_key(fleet, uav_id))
@@ -91,12 +115,18 @@ class EdgeService:
             if why is not None:
                 self.stats.reject(protocol.ProtocolError(why, "replay"))
                 log.warning("uav %d: rejected reference: %s", self.uav, why)
+                with self._cond:
+                    self._refused.add(ref.seq)
+                    self._cond.notify_all()
                 return
         with self._cond:
             if ref.step < self._step:
-                self.stats.reject(protocol.ProtocolError("reference for a past step", "step"))
-                return
-            self._refs[ref.step] = ref
+                if ref.seq <= self._last_ref_seq:
+                    self.stats.reject(protocol.ProtocolError("old reference (seq not newer)", "seq"))
+                    return
+                self._late[ref.seq] = ref  # delayed: applied at its release step (lockstep)
+            else:
+                self._refs[ref.step] = ref
             self._cond.notify_all()
 
     def _on_tick(self, key: str, payload: bytes) -> None:
@@ -111,10 +141,21 @@ class EdgeService:
                 self._manifests[manifest.tick_seq] = manifest
                 self._cond.notify_all()
 
+    def _on_fate(self, key: str, payload: bytes) -> None:
+        note = self.stats.decode(harness.decode_fate, payload)
+        if note is not None and note.uav == self.uav and note.kind == "ref":
+            with self._cond:
+                self._fates[note.seq] = note
+                self._fate_steps[note.step] = note
+                self._cond.notify_all()
+
     def _on_cloud(self, key: str, alive: bool) -> None:
         with self._cond:
             self._cloud_gone = not alive
+            latest = next(reversed(self._tele.values())) if (alive and self._tele) else None
             self._cond.notify_all()
+        if latest is not None:  # a (re)started cloud resumes from our latest telemetry
+            self.t.put(protocol.state_key(self.fleet, self.uav), latest)
 
     # ------------------------------------------------------------------ stepping
 
@@ -129,16 +170,27 @@ class EdgeService:
                 self._cond.wait(min(left, 0.5))
             return True
 
-    def step_batch(self, tick_seq: int, step0: int, n: int) -> StateBatch:
-        """Step ``n`` steps from ``step0`` with the references the cloud announced, publish telemetry."""
-        manifest_ok = self._wait(lambda: tick_seq in self._manifests, WAIT_S)
-        with self._cond:
-            manifest = self._manifests.pop(tick_seq, None)
-        wanted = manifest.ref_steps.get(self.uav, ()) if manifest else ()
-        if wanted:
-            self._wait(lambda: all(s in self._refs for s in wanted), WAIT_S)
-        elif not manifest_ok:
-            log.info("uav %d: no manifest for tick %d (cloud silent), flying on the SNN", self.uav, tick_seq)
+    def _delayed_due(self, step: int) -> list[int]:
+        """Seqs of references the chaos layer delayed until ``step``."""
+        return [seq for seq, note in self._fates.items() if note.fate == "delayed" and note.release_step == step]
+
+    def _ref_settled(self, step: int) -> bool:
+        """The reference for ``step`` is here, or its fate note is (lockstep)."""
+        return step in self._refs or step in self._fate_steps
+
+    def step_batch(self, tick: protocol.Tick) -> StateBatch:
+        """Step the tick's batch with the references the cloud announced, publish telemetry."""
+        step0, n = tick.step0, tick.n
+        wanted: tuple[int, ...] = ()
+        if tick.cloud_up:
+            manifest_ok = self._wait(lambda: tick.seq in self._manifests, WAIT_S)
+            with self._cond:
+                manifest = self._manifests.pop(tick.seq, None)
+            wanted = manifest.ref_steps.get(self.uav, ()) if manifest else ()
+            if wanted:
+                self._wait(lambda: all(self._ref_settled(s) for s in wanted), WAIT_S)
+            elif not manifest_ok:
+                log.info("uav %d: no manifest for tick %d (cloud silent), flying on the SNN", self.uav, tick.seq)
         core = self.core
         p = np.empty((n + 1, 3))
         v = np.empty((n + 1, 3))
@@ -148,13 +200,17 @@ class EdgeService:
         modes = []
         for j in range(n):
             k = step0 + j
+            due = self._delayed_due(k)
+            if due:  # a delayed reference is released at this step: wait for it to arrive
+                self._wait(lambda due=due: all(s in self._late or s in self._refused for s in due), WAIT_S)
             with self._cond:
                 self._step = k
-                ref = self._refs.pop(k, None)
+                candidates = [r for r in (self._refs.pop(k, None), *(self._late.pop(s, None) for s in due)) if r]
                 for old in [s for s in self._refs if s < k]:
                     del self._refs[old]
+            ref = max(candidates, key=lambda r: r.seq) if candidates else None
             u = None
-            if ref is not None:
+            if ref is not None and ref.seq > self._last_ref_seq:
                 u = ref.u
                 self._last_ref_seq = ref.seq
             es = core.step(u)
@@ -164,20 +220,30 @@ class EdgeService:
             if es.spikes:
                 self._raster_steps.append(np.full(len(es.fired), k, dtype=np.int32))
                 self._raster_neurons.append(np.asarray(es.fired, dtype=np.int32))
+        end = step0 + n
         with self._cond:
-            self._step = step0 + n
+            self._step = end
+            for s in [s for s in self._fate_steps if s < end]:
+                note = self._fate_steps.pop(s)
+                if note.fate != "delayed" or note.release_step < end:
+                    self._fates.pop(note.seq, None)
         mode = max(modes, key=lambda m: MODE_CODES[m]) if modes else core.mode
-        batch = StateBatch(uav=self.uav, seq=self._state_seq, step0=step0, n=n, p=p, v=v, u_hat=u_hat,
+        batch = StateBatch(uav=self.uav, seq=tick.seq, step0=step0, n=n, p=p, v=v, u_hat=u_hat,
                            spikes=spikes, weight_updates=core.snn.weight_updates, mode=mode,
                            ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
-        self._state_seq += 1
-        self.t.put(protocol.state_key(self.fleet, self.uav), harness.telemetry_of(batch).encode())
-        end = step0 + n
-        if step0 >= 0 and end <= self.scenario.steps:
+        payload = harness.telemetry_of(batch).encode()
+        with self._cond:
+            self._tele[tick.seq] = payload
+            while len(self._tele) > CACHE_TICKS:
+                self._tele.popitem(last=False)
+        self.t.put(protocol.state_key(self.fleet, self.uav), payload)
+        if end <= self.scenario.steps:
             self._log_p[step0:end + 1], self._log_v[step0:end + 1] = p, v
             self._log_u_hat[step0:end], self._log_spikes[step0:end] = u_hat, spikes
             if end - self._log_from >= LOG_CHUNK_STEPS:
                 self.flush_log(end)
+        if self.checkpoint is not None and (end // CHECKPOINT_EVERY) > (step0 // CHECKPOINT_EVERY):
+            save_checkpoint(self.checkpoint, core, end, self._last_ref_seq)
         return batch
 
     def flush_log(self, end: int) -> None:
@@ -203,20 +269,38 @@ class EdgeService:
             rejected=self.stats.rejected_total, raster_steps=steps, raster_neurons=neurons,
             stats={f"rejected.{k}": v for k, v in self.stats.rejected.items()} | {"accepted": self.stats.accepted})
 
+    def handle_tick(self, tick: protocol.Tick) -> bool:
+        """Process one tick; returns False at the stop tick."""
+        if tick.seq <= self._last_tick:  # re-sent tick: re-send what we sent for it
+            with self._cond:
+                payload = self._tele.get(tick.seq)
+            if payload is not None:
+                self.t.put(protocol.state_key(self.fleet, self.uav), payload)
+            return True
+        if tick.stop:
+            self._last_tick = tick.seq
+            with self._cond:
+                done = self._step
+            self.flush_log(done)
+            self.t.put(harness.edge_summary_key(self.fleet, self.uav), self.summary().encode())
+            return False
+        if tick.active and self.uav not in tick.active:
+            return True  # the clock does not count us in yet (we just came up): not our tick
+        if self._last_tick < 0 and tick.step0 > 0:
+            self._log_from = tick.step0  # joined mid-run: log from here
+        self._last_tick = tick.seq
+        self.step_batch(tick)
+        return True
+
     def run_lockstep(self, stop: threading.Event) -> None:
-        """Follow the clock until a stop tick or ``stop``; publish the summary at a stop tick."""
+        """Follow the clock until the stop tick or ``stop``; publish the summary at the stop tick."""
         while not stop.is_set():
             try:
                 tick = self._ticks.get(timeout=0.2)
             except queue.Empty:
                 continue
-            if tick.stop:
-                with self._cond:
-                    done = self._step
-                self.flush_log(done)
-                self.t.put(harness.edge_summary_key(self.fleet, self.uav), self.summary().encode())
+            if not self.handle_tick(tick):
                 return
-            self.step_batch(tick.seq, tick.step0, tick.n)
 
     def close(self) -> None:
         for sub in self._subs:
