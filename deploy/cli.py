@@ -38,6 +38,7 @@ ScenarioFile = Annotated[Path | None, typer.Option("--scenario-file", "-f", help
 Seed = Annotated[int | None, typer.Option("--seed", min=0, help="Override the scenario's seed.")]
 Steps = Annotated[int | None, typer.Option("--steps", min=1, help="Run only the first N steps (quick runs).")]
 Out = Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (default runs/<mode>-<scenario>-<time>).")]
+NoReport = Annotated[bool, typer.Option("--no-report", help="Skip report.md and the plots (report.json is kept).")]
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -108,8 +109,9 @@ def print_summary(report: dict, title: str) -> None:
 
 
 def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, quiet: bool,
-               run_dir: Path | None = None) -> dict:
-    """Build ``report.json`` from a sim or fleet result, write the run folder, print the summary."""
+               run_dir: Path | None = None, make_report: bool = False) -> dict:
+    """Build ``report.json`` from a sim or fleet result, write the run folder, print the summary;
+    with ``make_report`` also report.md and the plots (`render_report`)."""
     from deploy.runs import build_report, new_run_dir, write_run
     from deploy.sim import baseline_sizes
 
@@ -127,7 +129,22 @@ def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, q
     if not quiet:
         print_summary(report, f"{sc.name}: {mode}, seed {sc.seed}, {sc.steps} steps")
     console.print(f"run folder: {run_dir}  (report: {path})")
+    if make_report:
+        render_report(run_dir)
     return report
+
+
+def render_report(run_dir: Path, uav: int | None = None, timing: bool = True) -> Path | None:
+    """Write report.md and the PNGs of a run folder; a failure is a warning, never a lost run."""
+    from deploy.report import RunError, generate
+
+    try:
+        path = generate(run_dir, uav=uav, timing=timing)
+    except (RunError, ImportError, OSError, ValueError) as exc:
+        err_console.print(f"[yellow]warning:[/] no report.md for {run_dir}: {exc}")
+        return None
+    console.print(f"report: {path} (+ plots)")
+    return path
 
 
 def _progress(label: str):
@@ -147,8 +164,9 @@ def sim(
     steps: Steps = None,
     out: Out = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
+    no_report: NoReport = False,
 ) -> None:
-    """Run cloud and edge cores in one process (the reference run) and write report.json."""
+    """Run cloud and edge cores in one process (the reference run); write report.json, report.md, plots."""
     sc = load_scenario(scenario, scenario_file, seed, steps)
     from deploy.sim import run_sim
 
@@ -159,7 +177,7 @@ def sim(
         with _progress("sim") as progress:
             task = progress.add_task(sc.name, total=sc.steps, info="")
             result = run_sim(sc, on_batch=lambda done, rec: progress.update(task, completed=done))
-    finish_run(sc, result, "sim", time.perf_counter() - t0, out, quiet)
+    finish_run(sc, result, "sim", time.perf_counter() - t0, out, quiet, make_report=not no_report)
 
 
 fleet_app = typer.Typer(help="Launch and inspect a fleet of separate services over Zenoh.", no_args_is_help=True)
@@ -179,6 +197,7 @@ def fleet_up(
     fleet: Fleet = "default",
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No live progress or table.")] = False,
     log_level: Annotated[str, typer.Option(help="Log level of the service processes.")] = "WARNING",
+    no_report: NoReport = False,
 ) -> None:
     """Start a router (unless --connect), the cloud and one edge process per UAV; run in lockstep.
 
@@ -215,7 +234,8 @@ def fleet_up(
         fail(f"{exc}\n(logs in {run_dir / 'logs'})", code=1)
     except KeyboardInterrupt:
         fail("interrupted; every process was stopped", code=130)
-    finish_run(sc, result, "fleet", time.perf_counter() - t0, out, quiet, run_dir=run_dir)
+    finish_run(sc, result, "fleet", time.perf_counter() - t0, out, quiet, run_dir=run_dir,
+               make_report=not no_report)
 
 
 def protocol_fleet_ok(fleet: str) -> None:
@@ -277,6 +297,88 @@ def edge(
     except ScenarioError as exc:
         fail(str(exc))
     raise typer.Exit(code)
+
+
+# --------------------------------------------------------------------------- report, export, sweep
+
+RunDir = Annotated[Path, typer.Argument(help="Run folder (with report.json and flight.npz).")]
+
+
+@app.command("report")
+def report_cmd(
+    run_dir: RunDir,
+    uav: Annotated[int | None, typer.Option("--uav", "-u", min=1, help="UAV of the single-UAV figures "
+                                            "(default: the one with the most spikes).")] = None,
+    no_timing: Annotated[bool, typer.Option("--no-timing", help="Skip timing the SNN per step.")] = False,
+) -> None:
+    """Write report.md and PNG plots beside a run's report.json (sim, fleet or chaos run)."""
+    from deploy.report import RunError, generate
+
+    try:
+        path = generate(run_dir, uav=uav, timing=not no_timing)
+    except RunError as exc:
+        fail(str(exc))
+    console.print(f"report: {path} (+ plots in {run_dir})")
+
+
+@app.command("export")
+def export_cmd(
+    run_dir: RunDir,
+    mcap: Annotated[bool, typer.Option("--mcap", help="Write MCAP (Foxglove JSON schemas).")] = False,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Output file (default RUN_DIR/run.mcap).")] = None,
+    stride: Annotated[int, typer.Option("--stride", min=1, help="Export every N-th step.")] = 1,
+) -> None:
+    """Export a run folder for viewers: `--mcap` writes poses, u, û, spikes and obstacles as MCAP."""
+    from deploy.export import export_mcap
+    from deploy.report import RunError
+
+    if not mcap:
+        fail("choose a format: --mcap")
+    try:
+        path = export_mcap(run_dir, out, stride=stride)
+    except RunError as exc:
+        fail(str(exc))
+    console.print(f"mcap: {path}")
+
+
+@app.command("sweep")
+def sweep_cmd(
+    scenario: ScenarioName = None,
+    scenario_file: ScenarioFile = None,
+    seed: Seed = None,
+    steps: Steps = None,
+    schedule: Annotated[list[str] | None, typer.Option(
+        "--schedule", help="KIND[:VALUE][,FIELD=VALUE...], e.g. paper, periodic:10, event:0.05,period=20 "
+        "(repeatable; default: a built-in grid).")] = None,
+    sync: Annotated[str, typer.Option("--sync", help="Twin sync: on, off or both.")] = "both",
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder (default runs/sweep-<scenario>-...).")] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, max=2, help="Worker processes (spawn).")] = 2,
+    no_plot: Annotated[bool, typer.Option("--no-plot", help="Skip sweep.png.")] = False,
+) -> None:
+    """Run a grid of reference schedules in-process; table, Pareto front and best schedule."""
+    from deploy.runs import new_run_dir
+    from deploy.sweep import DEFAULT_GRID, SpecError, best_schedule, markdown_table, run_sweep, write_sweep
+
+    sc = load_scenario(scenario, scenario_file, seed, steps)
+    syncs = {"on": (True,), "off": (False,), "both": (True, False)}.get(sync)
+    if syncs is None:
+        fail(f"--sync: must be on, off or both (got {sync!r})")
+    try:
+        rows = run_sweep(sc, schedule or list(DEFAULT_GRID), syncs, workers=workers)
+    except SpecError as exc:
+        fail(str(exc))
+    folder = new_run_dir(out, sc, "sweep")
+    words = ["neurotwin sweep", f"--scenario-file {scenario_file}" if scenario_file else f"--scenario {sc.name}",
+             f"--seed {seed}" if seed is not None else "", f"--steps {steps}" if steps else "",
+             *(f"--schedule {x}" for x in schedule or []), f"--sync {sync}"]
+    paths = write_sweep(folder, sc, rows, command=" ".join(w for w in words if w), plot=not no_plot)
+    typer.echo(markdown_table(rows))
+    for s in syncs:
+        b = best_schedule(rows, s)
+        console.print(f"best (sync {'on' if s else 'off'}): " + (
+            f"{b['schedule']} saving {100 * b['saving']:.2f} %, max dev {b['deviation_max_m']:.4g} m" if b
+            else "none meets saving >= 95 % with max deviation <= paper's"))
+    console.print("written: " + ", ".join(str(p) for p in paths))
 
 
 def main() -> None:  # pragma: no cover - console-script entry
