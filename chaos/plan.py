@@ -352,6 +352,8 @@ class ChaosPlan:
             raise ChaosError(f"must be one of {', '.join(UNITS)} (got {units!r})", "units")
         if units == self.units:
             return self
+        if not self.faults:
+            return replace(self, units=units)
         if dt is None or not dt > 0:
             raise ChaosError(f"converting a plan from {self.units} to {units} needs the scenario's dt", "units")
         factor = dt if units == "seconds" else 1.0 / dt
