@@ -238,6 +238,77 @@ def fleet_up(
                make_report=not no_report)
 
 
+@fleet_app.command("status")
+def fleet_status(
+    connect: Annotated[str | None, typer.Option("--connect", "-c", help="Router endpoint, e.g. tls/host:7447.")] = None,
+    fleet: Fleet = "default",
+    zenoh_config: Annotated[Path | None, typer.Option(
+        "--zenoh-config", help="Client json5 (the `monitor` role of `neurotwin certs`) for a secured router.")] = None,
+    once: Annotated[bool, typer.Option("--once", help="Print one snapshot after --duration seconds and exit.")] = False,
+    duration: Annotated[float, typer.Option("--duration", min=0.1, help="Seconds to listen before --once.")] = 2.0,
+    expect: Annotated[int, typer.Option("--expect", min=0, help="UAVs 1..N must be up (exit 1 if not).")] = 0,
+) -> None:
+    """A live table of the cloud and every UAV, from liveliness and telemetry (Ctrl-C to stop)."""
+    from deploy.status import run_status
+
+    if connect is None and zenoh_config is None:
+        fail("need --connect ENDPOINT or --zenoh-config FILE")
+    try:
+        protocol_fleet_ok(fleet)
+        ok = run_status([connect] if connect else [], fleet=fleet, zenoh_config=_path(zenoh_config),
+                        duration_s=duration if once else None, expect=expect, console=console)
+    except ValueError as exc:
+        fail(str(exc))
+    except Exception as exc:  # zenoh.ZError: no router there
+        fail(f"cannot reach the fleet: {exc}", code=1)
+    if expect and not ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+def certs(
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write the kit into (created, mode 0700).")],
+    uavs: Annotated[str, typer.Option("--uavs", help="UAV ids: N (1..N), A-B or a comma list.")] = "6",
+    router_host: Annotated[str, typer.Option("--router-host", help="Name or address the hosts reach the router "
+                                             "by (in its certificate and the client configs).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port", min=1, max=65535)] = 7447,
+    listen_host: Annotated[str, typer.Option("--listen-host", help="Router listen address.")] = "0.0.0.0",
+    install_dir: Annotated[Path | None, typer.Option("--install-dir", help="Where the kit will live on the hosts "
+                                                     "(paths in the configs); default OUT_DIR.")] = None,
+    no_tls: Annotated[bool, typer.Option("--no-tls", help="tcp/ endpoints: user/password and ACL only.")] = False,
+    days: Annotated[int, typer.Option("--days", min=1, help="Certificate validity.")] = 825,
+) -> None:
+    """Make the security kit of a multi-host fleet: CA + certificates (mutual TLS), router credentials,
+    router.json5 with access control, one client json5 per role and the fleet key (deploy/README.md)."""
+    from deploy.certs import make_kit
+
+    try:
+        ids = _uav_ids(uavs)
+        kit = make_kit(out_dir, ids, router_host=router_host, port=port, listen_host=listen_host,
+                       install_dir=install_dir, tls=not no_tls, days=days)
+    except (ValueError, OSError) as exc:
+        fail(str(exc))
+    console.print(f"kit for UAVs {ids[0]}..{ids[-1]} in {out_dir} ({len(kit.files)} files; keys and configs "
+                  "mode 0600): router.json5 + credentials.txt + router*.pem on the router host, cloud.json5 + "
+                  "cloud*.pem + fleet.key on the cloud host, edge-<i>.json5 + edge-<i>*.pem + fleet.key on "
+                  "edge host i, ca.pem everywhere; keep ca-key.pem offline.")
+
+
+def _uav_ids(spec: str) -> list[int]:
+    spec = spec.strip()
+    if spec.isdigit():
+        return list(range(1, int(spec) + 1))
+    ids: list[int] = []
+    for part in spec.split(","):
+        a, _, b = part.strip().partition("-")
+        if not a.isdigit() or (b and not b.isdigit()):
+            raise ValueError(f"--uavs {spec!r}: use N, A-B or a comma list of ids")
+        ids += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    if not ids or min(ids) < 1:
+        raise ValueError(f"--uavs {spec!r}: no UAV ids (ids start at 1)")
+    return sorted(set(ids))
+
+
 def protocol_fleet_ok(fleet: str) -> None:
     from common.protocol import validate_fleet
 
@@ -248,13 +319,20 @@ def protocol_fleet_ok(fleet: str) -> None:
 def router(
     listen: Annotated[list[str] | None, typer.Option("--listen", "-l", help="Listen endpoint (repeatable).")] = None,
     connect: Annotated[list[str] | None, typer.Option("--connect", help="Peer router (repeatable).")] = None,
+    config: Annotated[Path | None, typer.Option("--config", help="Zenoh router json5, as for `zenohd -c` "
+                                                "(deploy/zenoh/router.json5: access control, TLS); "
+                                                "--listen replaces its endpoints.")] = None,
 ) -> None:
     """Run a Zenoh router (a Zenoh session in router mode); the official zenohd works as a drop-in."""
-    from deploy.router import run_router
+    from deploy.router import _listening, run_router
 
-    endpoints = listen or ["tcp/127.0.0.1:7447"]
-    console.print(f"router listening on {', '.join(endpoints)} (Ctrl-C to stop)")
-    run_router(endpoints, connect=connect or [])
+    endpoints = listen or ([] if config else ["tcp/127.0.0.1:7447"])
+    shown = endpoints or _listening(str(config))
+    console.print(f"router listening on {', '.join(shown)}{f' with {config}' if config else ''} (Ctrl-C to stop)")
+    try:
+        run_router(endpoints, connect=connect or [], config_file=str(config) if config else None)
+    except Exception as exc:  # zenoh.ZError: a bad config file, a taken port
+        fail(f"router: {exc}", code=1)
 
 
 @app.command()
@@ -264,15 +342,46 @@ def cloud(
     scenario_file: ScenarioFile = None,
     seed: Seed = None,
     fleet: Fleet = "default",
+    fleet_key_file: FleetKeyFile = None,
+    zenoh_config: ZenohConfig = None,
 ) -> None:
-    """Run the cloud service: virtual twin, CVT and control law; publishes uav/<id>/ref."""
+    """Run the cloud service: virtual twin, CVT and control law; publishes uav/<id>/ref (signed with the fleet key)."""
     import logging
 
     from deploy.process import serve_cloud
 
     sc = load_scenario(scenario, scenario_file, seed)
     logging.basicConfig(level="INFO")
-    raise typer.Exit(serve_cloud(sc, [connect], fleet))
+    key = _fleet_key(fleet_key_file)
+    raise typer.Exit(serve_cloud(sc, _endpoints(connect, zenoh_config), fleet, fleet_key=key,
+                                 zenoh_config=_path(zenoh_config)))
+
+
+FleetKeyFile = Annotated[Path | None, typer.Option(
+    "--fleet-key-file", envvar="NEUROTWIN_FLEET_KEY_FILE",
+    help="Fleet key (hex, mode 0600; `neurotwin certs` makes one): the cloud signs every reference, edges "
+         "reject unsigned, forged and replayed ones. Without it references are not authenticated.")]
+ZenohConfig = Annotated[Path | None, typer.Option(
+    "--zenoh-config", help="Zenoh client json5 (credentials, TLS), e.g. from `neurotwin certs`.")]
+
+
+def _path(p: Path | None) -> str | None:
+    return str(p) if p is not None else None
+
+
+def _endpoints(connect: str, zenoh_config: Path | None) -> list[str]:
+    """``--connect``, except that the default endpoint gives way to a ``--zenoh-config``'s own."""
+    return [] if zenoh_config is not None and connect == "tcp/127.0.0.1:7447" else [connect]
+
+
+def _fleet_key(path: Path | None) -> bytes | None:
+    from deploy.process import load_fleet_key
+
+    try:
+        return load_fleet_key(_path(path))
+    except ValueError as exc:
+        fail(str(exc))
+        raise
 
 
 @app.command()
@@ -282,6 +391,8 @@ def edge(
     scenario: ScenarioName = None,
     scenario_file: ScenarioFile = None,
     fleet: Fleet = "default",
+    fleet_key_file: FleetKeyFile = None,
+    zenoh_config: ZenohConfig = None,
 ) -> None:
     """Run one edge agent: its SNN and plant; gets the scenario from the cloud unless given one."""
     import logging
@@ -292,8 +403,10 @@ def edge(
     if sc is not None and uav > sc.n_uavs:
         fail(f"--uav {uav}: scenario {sc.name} has UAVs 1..{sc.n_uavs}")
     logging.basicConfig(level="INFO")
+    key = _fleet_key(fleet_key_file)
     try:
-        code = serve_edge(uav, [connect], fleet, sc)
+        code = serve_edge(uav, _endpoints(connect, zenoh_config), fleet, sc, fleet_key=key,
+                          zenoh_config=_path(zenoh_config))
     except ScenarioError as exc:
         fail(str(exc))
     raise typer.Exit(code)
