@@ -34,10 +34,27 @@ Our choices, each documented where it is made:
   r_s. We evaluate it with the gap ``max(|p_ij| - r_s, gap_floor)``, ``gap_floor = 0.05 (r_d -
   r_s)``: the repulsion is monotone in distance, finite, and maximal (kc1/gap_floor^2) for every
   pair at or inside ``r_s + gap_floor``. Coincident UAVs (|p_ij| = 0) are pushed apart along +x.
+
+Performance (issue 7). `control_law` is on the critical path of the sim and of the lockstep
+fleet, so per-call overhead matters as much as asymptotics:
+
+* Neighbour pairs (`neighbour_pairs`): for n <= ``DENSE_MAX_N`` an exact dense pairwise path (one
+  (n, n, 3) difference array, no k-d tree construction); above it ``cKDTree.query_pairs``. Both
+  return the same pairs in the same lexicographic (i, j) order with the same per-pair arithmetic,
+  so the two paths give bit-identical u (`tests/test_perf_paths.py`). The per-UAV sums are then
+  ``np.bincount`` over that order: u_i = (sum over j > i of f_ij) - (sum over k < i of f_ki), each
+  in increasing index order. This canonical order differs from the k-d tree's traversal order the
+  first version used, so u may differ from that version in the last bits (never more; the
+  closed-loop tests and report metrics are unchanged); runs stay deterministic.
+* Obstacles: their arrays are cached per obstacle tuple; the UAV-to-centre distances are computed
+  once per call and shared by detection (Table 2) and the safety term; when no UAV is within
+  ``radius + r_d`` of any obstacle (the usual case) both are skipped exactly (each would
+  contribute nothing).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -53,10 +70,81 @@ GAP_FLOOR_FRACTION = 0.05
 _EPS = 1e-12
 #: The obstacle safety term acts within r_s + SAFETY_RANGE_FRACTION (r_d - r_s) of a surface.
 SAFETY_RANGE_FRACTION = 0.5
+#: Up to this many UAVs `neighbour_pairs` uses the exact dense pairwise path instead of a k-d tree.
+DENSE_MAX_N = 64
+#: The k-d tree is queried slightly beyond r_d, then pairs are filtered with our own distance, so
+#: both paths decide |p_ij| < r_d from the same floating-point distance.
+_TREE_SLACK = 1e-9
 
 
 def _as_array(x: np.ndarray) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=256)
+def _vec3(x: tuple[float, ...]) -> np.ndarray:
+    """A gain tuple as a read-only float array (cached: a tuple -> array conversion costs ~1 us)."""
+    a = np.array(x, dtype=np.float64)
+    a.setflags(write=False)
+    return a
+
+
+def _gain(x: Sequence[float] | np.ndarray) -> np.ndarray:
+    return _vec3(x) if isinstance(x, tuple) else _as_array(x)
+
+
+@functools.lru_cache(maxsize=64)
+def _upper(n: int) -> np.ndarray:
+    """(n, n) bool, True strictly above the diagonal (pairs i < j), read-only."""
+    m = np.triu(np.ones((n, n), dtype=bool), k=1)
+    m.setflags(write=False)
+    return m
+
+
+def _sqnorm(x: np.ndarray) -> np.ndarray:
+    """|x|^2 along the last axis; the same reduction for (P, 3) and (n, n, 3) inputs (bit-identical per row)."""
+    return (x * x).sum(axis=-1)
+
+
+def neighbour_pairs(p: np.ndarray, r_d: float, method: str = "auto") -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                                np.ndarray]:
+    """All pairs of eq. 6's neighbourhood, ``(i, j, p_ij, d)`` with i < j and d = |p_j - p_i| < r_d.
+
+    Pairs are in lexicographic (i, j) order. ``method``: ``"dense"`` (an (n, n, 3) difference
+    array; O(n^2) memory, fastest for small n), ``"tree"`` (``cKDTree.query_pairs``; O(n log n)
+    plus the pairs) or ``"auto"`` (dense for n <= ``DENSE_MAX_N``). Both give identical arrays.
+    """
+    n = p.shape[0]
+    if method == "auto":
+        method = "dense" if n <= DENSE_MAX_N else "tree"
+    if method == "dense":
+        diff = p[None, :, :] - p[:, None, :]  # diff[i, j] = p_j - p_i
+        d_all = np.sqrt(_sqnorm(diff))
+        i, j = np.nonzero((d_all < r_d) & _upper(n))
+        return i, j, diff[i, j], d_all[i, j]
+    if method != "tree":
+        raise ValueError(f"neighbour_pairs: method must be 'auto', 'dense' or 'tree' (got {method!r})")
+    pairs = cKDTree(p).query_pairs(r_d * (1.0 + _TREE_SLACK), output_type="ndarray")
+    if pairs.size == 0:
+        empty = np.zeros(0, dtype=np.intp)
+        return empty, empty, np.zeros((0, 3)), np.zeros(0)
+    i, j = pairs[:, 0].astype(np.intp), pairs[:, 1].astype(np.intp)  # query_pairs gives i < j
+    order = np.argsort(i * n + j, kind="stable")
+    i, j = i[order], j[order]
+    p_ij = p[j] - p[i]
+    d = np.sqrt(_sqnorm(p_ij))
+    keep = d < r_d  # eq. 6 is strict
+    return i[keep], j[keep], p_ij[keep], d[keep]
+
+
+def _pair_sums(i: np.ndarray, j: np.ndarray, f: np.ndarray, n: int) -> np.ndarray:
+    """(n, 3) u with u_i = sum_{pairs (i, j)} f - sum_{pairs (k, i)} f, summed in pair order (bincount)."""
+    axes = np.arange(3)
+    i3 = (3 * i)[:, None] + axes
+    j3 = (3 * j)[:, None] + axes
+    flat = f.ravel()
+    return (np.bincount(i3.ravel(), weights=flat, minlength=3 * n)
+            - np.bincount(j3.ravel(), weights=flat, minlength=3 * n)).reshape(n, 3)
 
 
 def formation_control(
@@ -69,7 +157,7 @@ def formation_control(
 ) -> np.ndarray:
     """Eq. 7 with the authors' damping term: u_f = -Kp (p - c) - Kv (v - v_ref); Kp, Kv diagonal (3,)."""
     p, v, targets, v_ref = _as_array(p), _as_array(v), _as_array(targets), _as_array(v_ref)
-    return -_as_array(kp) * (p - targets) - _as_array(kv) * (v - v_ref)
+    return -_gain(kp) * (p - targets) - _gain(kv) * (v - v_ref)
 
 
 def _repulsion_magnitude(d: np.ndarray, r_s: float, r_d: float, kc1: float, profile: str) -> np.ndarray:
@@ -92,45 +180,68 @@ def collision_avoidance(
     kc1: float,
     kc2: float,
     profile: str = "literal",
+    method: str = "auto",
 ) -> np.ndarray:
     """Eq. 8-9 summed over the neighbours N_i of eq. 6 (|p_ij| < r_d): (n, 3) u_c.
 
     u_c_i = sum_j [-kc1 / (|p_ij| - r_s)^2 * p_ij / |p_ij| + kc2 v_ij]; pairs come from
-    ``cKDTree.query_pairs(r_d)``. The gap is guarded (module docstring); ``profile="shifted"``
-    makes the repulsion continuous (0 at r_d).
+    `neighbour_pairs` (dense for small n, else ``cKDTree.query_pairs``; ``method`` forces one).
+    The gap is guarded (module docstring); ``profile="shifted"`` makes the repulsion continuous
+    (0 at r_d).
     """
     p, v = _as_array(p), _as_array(v)
     n = p.shape[0]
-    u = np.zeros((n, 3))
     if n < 2:
-        return u
-    pairs = cKDTree(p).query_pairs(r_d, output_type="ndarray")
-    if pairs.size == 0:
-        return u
-    i, j = pairs[:, 0], pairs[:, 1]
-    p_ij = p[j] - p[i]
-    d = np.sqrt(np.einsum("ij,ij->i", p_ij, p_ij))
-    keep = d < r_d  # eq. 6 is strict; query_pairs includes d == r_d
-    i, j, p_ij, d = i[keep], j[keep], p_ij[keep], d[keep]
+        return np.zeros((n, 3))
+    i, j, p_ij, d = neighbour_pairs(p, r_d, method)
     if i.size == 0:
-        return u
-    unit = np.empty_like(p_ij)
-    ok = d > _EPS
-    unit[ok] = p_ij[ok] / d[ok, None]
-    unit[~ok] = (1.0, 0.0, 0.0)
+        return np.zeros((n, 3))
+    if d.min() > _EPS:
+        unit = p_ij / d[:, None]
+    else:
+        unit = np.empty_like(p_ij)
+        ok = d > _EPS
+        unit[ok] = p_ij[ok] / d[ok, None]
+        unit[~ok] = (1.0, 0.0, 0.0)
     mag = _repulsion_magnitude(d, r_s, r_d, kc1, profile)
     f = -mag[:, None] * unit + kc2 * (v[j] - v[i])  # u_c_ij acting on i; on j it is -f
-    for axis in range(3):
-        u[:, axis] = np.bincount(i, weights=f[:, axis], minlength=n) - np.bincount(
-            j, weights=f[:, axis], minlength=n
-        )
-    return u
+    return _pair_sums(i, j, f, n)
+
+
+@functools.lru_cache(maxsize=64)
+def _obstacle_arrays_cached(obstacles: tuple[Obstacle, ...]) -> tuple[np.ndarray, np.ndarray]:
+    centers = np.array([o.center for o in obstacles], dtype=np.float64).reshape(-1, 3)
+    radii = np.array([o.radius for o in obstacles], dtype=np.float64)
+    centers.setflags(write=False)
+    radii.setflags(write=False)
+    return centers, radii
 
 
 def _obstacle_arrays(obstacles: Sequence[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
-    centers = np.array([o.center for o in obstacles], dtype=np.float64).reshape(-1, 3)
-    radii = np.array([o.radius for o in obstacles], dtype=np.float64)
-    return centers, radii
+    """(centres (K, 3), radii (K,)), read-only, cached per obstacle tuple."""
+    return _obstacle_arrays_cached(tuple(obstacles))
+
+
+def _norm_rows(x: np.ndarray) -> np.ndarray:
+    """|x| along the last axis (the same values as ``np.linalg.norm(x, axis=-1)``, fewer calls)."""
+    return np.sqrt(_sqnorm(x))
+
+
+_HORIZONTAL = np.array([1.0, 1.0, 0.0])
+_HORIZONTAL.setflags(write=False)
+
+
+def _detect(rel: np.ndarray, dist: np.ndarray, radii: np.ndarray, heading: np.ndarray, r_d: float,
+            fov_deg: float) -> np.ndarray:
+    """Table 2's detection test from precomputed ``rel = c - p`` (n, K, 3) and ``dist = |rel|`` (n, K)."""
+    speed = _norm_rows(heading)
+    in_range = dist < radii[None, :] + r_d
+    dot = np.einsum("nkc,nc->nk", rel, heading)
+    cos_fov = math.cos(math.radians(fov_deg))
+    # angle < fov  <=>  cos(angle) > cos(fov); written without division
+    in_fov = dot > cos_fov * dist * speed[:, None]
+    moving = (speed > MIN_SPEED)[:, None]
+    return in_range & in_fov & moving
 
 
 def detect_obstacles(
@@ -147,15 +258,7 @@ def detect_obstacles(
     if centers.shape[0] == 0:
         return np.zeros((p.shape[0], 0), dtype=bool)
     to_obs = centers[None, :, :] - p[:, None, :]  # (n, K, 3)
-    dist = np.linalg.norm(to_obs, axis=-1)
-    speed = np.linalg.norm(v, axis=-1)
-    in_range = dist < radii[None, :] + r_d
-    dot = np.einsum("nkc,nc->nk", to_obs, v)
-    cos_fov = math.cos(math.radians(fov_deg))
-    # angle < fov  <=>  cos(angle) > cos(fov); written without division
-    in_fov = dot > cos_fov * dist * speed[:, None]
-    moving = (speed > MIN_SPEED)[:, None]
-    return in_range & in_fov & moving
+    return _detect(to_obs, _norm_rows(to_obs), radii, v, r_d, fov_deg)
 
 
 def flight_direction(p: np.ndarray, v: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -163,8 +266,52 @@ def flight_direction(p: np.ndarray, v: np.ndarray, targets: np.ndarray) -> np.nd
     ``MIN_SPEED`` (our choice: a hovering UAV looks where it is about to fly, so it cannot rest in
     front of an obstacle it does not see)."""
     p, v, targets = _as_array(p), _as_array(v), _as_array(targets)
-    slow = np.linalg.norm(v, axis=1) <= MIN_SPEED
+    slow = _norm_rows(v) <= MIN_SPEED
+    if not slow.any():
+        return v
     return np.where(slow[:, None], targets - p, v)
+
+
+def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, rel: np.ndarray, dist: np.ndarray,
+               radii: np.ndarray, control: Control) -> tuple[np.ndarray, np.ndarray]:
+    """`obstacle_waypoints` from precomputed ``rel = c - p`` and ``dist = |rel|`` (see there)."""
+    n = p.shape[0]
+    heading = flight_direction(p, v, targets)
+    det = _detect(rel, dist, radii, heading, control.r_d, control.fov_deg)
+    if not det.any():
+        return targets, np.zeros(n, dtype=bool)
+    ui, ok = np.nonzero(det)  # detected pairs
+    vu, rad = heading[ui], radii[ok]
+    # horizontal flight direction f and sideways direction s (away from the obstacle)
+    fh = vu * _HORIZONTAL
+    fn = _norm_rows(fh)[:, None]
+    f = np.where(fn > MIN_SPEED, fh / np.maximum(fn, _EPS), 0.0)
+    away = -rel[ui, ok] * _HORIZONTAL  # (p - c), horizontal
+    away = away - np.einsum("ij,ij->i", away, f)[:, None] * f
+    an = _norm_rows(away)[:, None]
+    right = f[:, [1, 0, 2]] * np.array([1.0, -1.0, 0.0])  # f x e_z = (f_y, -f_x, 0)
+    right[_norm_rows(right) < 0.5] = (0.0, -1.0, 0.0)  # no flight direction: -y
+    s = np.where(an > 1e-9, away / np.maximum(an, _EPS), right)
+    step = control.obstacle_step_m
+    k_max = int(math.ceil(2.0 * (float(radii.max()) + control.r_d) / step)) + 1
+    k = np.arange(1, k_max + 1, dtype=np.float64)
+    disp_dir = step * (s - f)  # (m, 3)
+    # candidate waypoints w = p + k disp_dir; c - w = rel - k disp_dir
+    to_obs = rel[ui, ok][:, None, :] - k[None, :, None] * disp_dir[:, None, :]  # (m, K, 3)
+    dist_w = _norm_rows(to_obs)
+    speed = _norm_rows(vu)
+    dot = np.einsum("mkc,mc->mk", to_obs, vu)
+    cos_fov = math.cos(math.radians(control.fov_deg))
+    still = (dist_w < (rad + control.r_d)[:, None]) & (dot > cos_fov * dist_w * speed[:, None])
+    free = ~still
+    first = np.where(free.any(axis=1), free.argmax(axis=1), k_max - 1)
+    disp = (first + 1.0)[:, None] * disp_dir
+    total = np.bincount(((3 * ui)[:, None] + np.arange(3)).ravel(), weights=disp.ravel(),
+                        minlength=3 * n).reshape(n, 3)
+    detected = det.any(axis=1)
+    out = np.array(targets, dtype=np.float64, copy=True)
+    out[detected] = p[detected] + total[detected]
+    return out, detected
 
 
 def obstacle_waypoints(
@@ -187,47 +334,37 @@ def obstacle_waypoints(
     Detected UAVs get the waypoint as target; the others keep ``targets``.
     """
     p, v, targets = _as_array(p), _as_array(v), _as_array(targets)
-    out = np.array(targets, dtype=np.float64, copy=True)
     n = p.shape[0]
     if not obstacles:
-        return out, np.zeros(n, dtype=bool)
+        return np.array(targets, copy=True), np.zeros(n, dtype=bool)
     centers, radii = _obstacle_arrays(obstacles)
-    heading = flight_direction(p, v, targets)
-    det = detect_obstacles(p, heading, obstacles, control.r_d, control.fov_deg)
-    if not det.any():
-        return out, np.zeros(n, dtype=bool)
-    ui, ok = np.nonzero(det)  # detected pairs
-    pu, vu, c, rad = p[ui], heading[ui], centers[ok], radii[ok]
-    # horizontal flight direction f and sideways direction s (away from the obstacle)
-    fh = vu * np.array([1.0, 1.0, 0.0])
-    fn = np.linalg.norm(fh, axis=1, keepdims=True)
-    f = np.where(fn > MIN_SPEED, fh / np.maximum(fn, _EPS), 0.0)
-    away = (pu - c) * np.array([1.0, 1.0, 0.0])
-    away = away - np.einsum("ij,ij->i", away, f)[:, None] * f
-    an = np.linalg.norm(away, axis=1, keepdims=True)
-    right = np.cross(f, np.array([0.0, 0.0, 1.0]))
-    right[np.linalg.norm(right, axis=1) < 0.5] = (0.0, -1.0, 0.0)  # no flight direction: -y
-    s = np.where(an > 1e-9, away / np.maximum(an, _EPS), right)
-    step = control.obstacle_step_m
-    k_max = int(math.ceil(2.0 * (float(radii.max()) + control.r_d) / step)) + 1
-    k = np.arange(1, k_max + 1, dtype=np.float64)
-    disp_dir = step * (s - f)  # (m, 3)
-    w = pu[:, None, :] + k[None, :, None] * disp_dir[:, None, :]  # (m, K, 3) candidate waypoints
-    to_obs = c[:, None, :] - w
-    dist = np.linalg.norm(to_obs, axis=-1)
-    speed = np.linalg.norm(vu, axis=1)
-    dot = np.einsum("mkc,mc->mk", to_obs, vu)
-    cos_fov = math.cos(math.radians(control.fov_deg))
-    still = (dist < (rad + control.r_d)[:, None]) & (dot > cos_fov * dist * speed[:, None])
-    free = ~still
-    first = np.where(free.any(axis=1), free.argmax(axis=1), k_max - 1)
-    disp = (first + 1.0)[:, None] * disp_dir
-    total = np.zeros((n, 3))
-    for axis in range(3):
-        total[:, axis] = np.bincount(ui, weights=disp[:, axis], minlength=n)
-    detected = det.any(axis=1)
-    out[detected] = p[detected] + total[detected]
-    return out, detected
+    rel = centers[None, :, :] - p[:, None, :]
+    out, det = _waypoints(p, v, targets, rel, _norm_rows(rel), radii, control)
+    return (np.array(out, copy=True) if out is targets else out), det
+
+
+def _repulsion(v: np.ndarray, rel: np.ndarray, dc: np.ndarray, radii: np.ndarray, control: Control) -> np.ndarray:
+    """`obstacle_repulsion` from precomputed ``rel = c - p`` and ``dc = |rel|`` (see there)."""
+    n = rel.shape[0]
+    d = dc - radii[None, :]
+    r_o = control.r_s + SAFETY_RANGE_FRACTION * (control.r_d - control.r_s)
+    near = d < r_o
+    if not near.any():
+        return np.zeros((n, 3))
+    ui, ok = np.nonzero(near)
+    rel_n, dc_n = rel[ui, ok], dc[ui, ok]
+    if dc_n.min() > _EPS:
+        unit = rel_n / dc_n[:, None]
+    else:
+        unit = np.empty((ui.size, 3))
+        has_dir = dc_n > _EPS
+        unit[has_dir] = rel_n[has_dir] / dc_n[has_dir, None]
+        unit[~has_dir] = (1.0, 0.0, 0.0)
+    mag = _repulsion_magnitude(d[ui, ok], control.r_s, r_o, control.kc1, control.collision_profile)
+    closing = np.maximum(np.einsum("ij,ij->i", v[ui], unit), 0.0)
+    f = -mag[:, None] * unit - control.kc2 * closing[:, None] * unit
+    return np.bincount(((3 * ui)[:, None] + np.arange(3)).ravel(), weights=f.ravel(),
+                       minlength=3 * n).reshape(n, 3)
 
 
 def obstacle_repulsion(
@@ -250,24 +387,7 @@ def obstacle_repulsion(
         return np.zeros((n, 3))
     centers, radii = _obstacle_arrays(obstacles)
     rel = centers[None, :, :] - p[:, None, :]  # (n, K, 3) towards the centre
-    dc = np.linalg.norm(rel, axis=-1)
-    d = dc - radii[None, :]
-    r_o = control.r_s + SAFETY_RANGE_FRACTION * (control.r_d - control.r_s)
-    near = d < r_o
-    if not near.any():
-        return np.zeros((n, 3))
-    ui, ok = np.nonzero(near)
-    unit = np.empty((ui.size, 3))
-    has_dir = dc[ui, ok] > _EPS
-    unit[has_dir] = rel[ui, ok][has_dir] / dc[ui, ok][has_dir, None]
-    unit[~has_dir] = (1.0, 0.0, 0.0)
-    mag = _repulsion_magnitude(d[ui, ok], control.r_s, r_o, control.kc1, control.collision_profile)
-    closing = np.maximum(np.einsum("ij,ij->i", v[ui], unit), 0.0)
-    f = -mag[:, None] * unit - control.kc2 * closing[:, None] * unit
-    u = np.zeros((n, 3))
-    for axis in range(3):
-        u[:, axis] = np.bincount(ui, weights=f[:, axis], minlength=n)
-    return u
+    return _repulsion(v, rel, _norm_rows(rel), radii, control)
 
 
 def saturate(u: np.ndarray, u_max: float) -> np.ndarray:
@@ -294,21 +414,34 @@ def control_law(
     saturates |u_i|.
     """
     p, v = _as_array(p), _as_array(v)
-    use_targets, _ = obstacle_waypoints(p, v, targets, obstacles, control)
+    use_targets = targets
+    u_obs = None
+    if obstacles:
+        centers, radii = _obstacle_arrays(obstacles)
+        rel = centers[None, :, :] - p[:, None, :]  # (n, K, 3) towards the centres
+        dc = _norm_rows(rel)
+        # Detection needs |p - c| < radius + r_d and the safety term |p - c| - radius < r_o < r_d:
+        # when no UAV is that close to any obstacle, both contribute exactly nothing.
+        if (dc < radii + control.r_d).any():
+            use_targets, _ = _waypoints(p, v, _as_array(targets), rel, dc, radii, control)
+            if control.obstacle_repulsion:
+                u_obs = _repulsion(v, rel, dc, radii, control)
     u = formation_control(p, v, use_targets, v_ref, control.kp, control.kv)
-    u = u + collision_avoidance(
-        p, v, control.r_s, control.r_d, control.kc1, control.kc2, control.collision_profile
-    )
-    if obstacles and control.obstacle_repulsion:
-        u = u + obstacle_repulsion(p, v, obstacles, control)
+    u += collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2, control.collision_profile)
+    if u_obs is not None:
+        u += u_obs
     return saturate(u, control.u_max)
 
 
 def min_pair_distance(p: np.ndarray) -> float:
     """Smallest distance between two UAVs (inf for fewer than two)."""
     p = _as_array(p)
-    if p.shape[0] < 2:
+    n = p.shape[0]
+    if n < 2:
         return math.inf
+    if n <= DENSE_MAX_N:
+        diff = p[None, :, :] - p[:, None, :]
+        return float(np.sqrt(_sqnorm(diff)[_upper(n)].min()))
     d, _ = cKDTree(p).query(p, k=2)
     return float(d[:, 1].min())
 

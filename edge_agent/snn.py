@@ -85,8 +85,30 @@ def _costs(params: SNN, dt: float, literal: bool) -> tuple[float, float]:
     return (params.nu, params.mu) if literal else (params.nu * dt, params.mu * dt * dt)
 
 
+_NO_SPIKES = np.zeros(0, dtype=np.int64)
+_NO_SPIKES.setflags(write=False)
+
+
+def _finite_vector(u: np.ndarray | Sequence[float], n_out: int) -> np.ndarray:
+    """``u`` as a float array of shape (n_out,), or ValueError."""
+    u_arr = np.asarray(u, dtype=float)
+    if u_arr.shape != (n_out,) or not math.isfinite(float(np.abs(u_arr).max())):
+        raise ValueError(f"u: must be {n_out} finite numbers (got {u!r})")
+    return u_arr
+
+
 class SpikeCodingNetwork:
-    """Fast exact core of the discretised eq. 1-3 (see the module docstring)."""
+    """Fast exact core of the discretised eq. 1-3 (see the module docstring).
+
+    Arithmetic form (issue 7). Every product with D or W is written elementwise in a fixed order,
+    never through BLAS: ``D^T x = sum_k D[k] x_k`` (k = 0, 1, 2 in turn), ``W psi`` is
+    ``(W * psi).sum(axis=1)``, ``|x|^2 = x_0^2 + x_1^2 + x_2^2``, and the fast-weight column of
+    a spike, ``Omega_f[:, i] = D^T D_i + mu' e_i``, is applied as ``V -= G[i]; V_i -= mu'`` with
+    ``G = D^T D`` formed by the same elementwise sums. The same operations on stacked arrays give
+    the same bits, so `edge_agent.snn_batch.SpikeCodingNetworkBatch` (M of these stepped at once)
+    reproduces M separate instances exactly. With small n_out this costs about as many numpy
+    calls as the BLAS form.
+    """
 
     def __init__(self, params: SNN, dt: float, n_out: int = 3, seed: int | Sequence[int] = 0,
                  max_spikes_per_step: int | None = None, literal_costs: bool = False) -> None:
@@ -99,12 +121,11 @@ class SpikeCodingNetwork:
         self.p = params.dendrites
         self.D, self.M, self.theta = _draw(params, n_out, seed)
         self.nu_c, self.mu_c = _costs(params, dt, literal_costs)
-        self.T = 0.5 * (np.einsum("ij,ij->j", self.D, self.D) + self.nu_c + self.mu_c)  # thresholds
-        self.Omega_f = self.D.T @ self.D + self.mu_c * np.eye(n)  # fast weights, column i = reset of i
-        self.d_norm = np.sqrt(np.einsum("ij,ij->j", self.D, self.D))
+        self._derive()
         self.a = math.exp(-params.lam * dt)  # per-step leak of r and V
         self.g = 1.0 - math.exp(-params.k * dt)  # per-step gain of the error feedback
         self.learn_rate = params.eta * dt
+        self.err_thr2 = params.error_threshold ** 2
         self.max_spikes = n if max_spikes_per_step is None else int(max_spikes_per_step)
         # lazy state: r = s*rb, M^T r = s*xb, D r = s*uhb; V = c*V0 + D^T Q
         self.s = 1.0
@@ -120,10 +141,22 @@ class SpikeCodingNetwork:
         self.steps = 0
         self.spikes_total = 0
         self.spikes_last_step = 0
-        self.fired_last_step = np.zeros(0, dtype=np.int64)
+        self.fired_last_step = _NO_SPIKES
         self.weight_updates = 0
         self.ops_total = 0
         self.ops_last_step = 0
+
+    def _derive(self) -> None:
+        """Quantities fixed by D: thresholds T, |D_i|, the rows of D."""
+        self.T = 0.5 * (np.einsum("ij,ij->j", self.D, self.D) + self.nu_c + self.mu_c)  # thresholds
+        self.d_norm = np.sqrt(np.einsum("ij,ij->j", self.D, self.D))
+        self._rows = list(self.D)  # D[k] views, for D^T x = sum_k D[k] x_k
+        # G = D^T D by the same elementwise sums: row i is D^T D_i, the fast-weight column of a
+        # spike of neuron i without its mu' e_i part (G is symmetric; rows are contiguous)
+        g = self._rows[0][:, None] * self._rows[0]
+        for row in self._rows[1:]:
+            g += row[:, None] * row
+        self.G = g
 
     # ------------------------------------------------------------------ outputs
 
@@ -138,11 +171,16 @@ class SpikeCodingNetwork:
     @property
     def V(self) -> np.ndarray:
         """The membrane (materialised on demand; not counted in ops)."""
-        return self.c * self.V0 + self.D.T @ self.Q
+        return self._materialise()
 
     @property
     def Omega_s(self) -> np.ndarray:
         return self.D.T @ self.W
+
+    @property
+    def Omega_f(self) -> np.ndarray:
+        """The fast weights D^T D + mu' I (formed on demand; the step uses one column per spike)."""
+        return self.D.T @ self.D + self.mu_c * np.eye(self.n)
 
     def dense_ann_ops_per_step(self) -> int:
         """MACs of a dense recurrent ANN with the same weights evaluated every step: encoder D^T e
@@ -153,6 +191,14 @@ class SpikeCodingNetwork:
 
     # ------------------------------------------------------------------ dynamics
 
+    def _dtx(self, x: list[float]) -> np.ndarray:
+        """D^T x as sum_k D[k] x_k, in order k = 0, 1, ... (a fresh array)."""
+        rows = self._rows
+        acc = rows[0] * x[0]
+        for k in range(1, len(rows)):
+            acc += rows[k] * x[k]
+        return acc
+
     def step(self, u: np.ndarray | None) -> np.ndarray:
         """Advance one dt (eq. 1-3); ``u`` is the reference if one arrived this step, else None."""
         ops = 0
@@ -160,14 +206,16 @@ class SpikeCodingNetwork:
         # 1. learned slow drive (eq. 2's Omega_s psi), accumulated in the n_out space, and the leak
         s0 = self.s  # psi is taken at the r of the start of the step
         psi = None
-        if self.learned:
+        learned = self.learned
+        if learned:
             psi = np.tanh(s0 * self.xb + self.theta)
             ops += 3 * p
         self.c *= self.a
-        self.Q *= self.a
+        Q = self.Q
+        Q *= self.a
         ops += 1 + o
-        if self.learned:
-            self.Q += self.dt * (self.W @ psi)
+        if learned:
+            Q += self.dt * (self.W * psi).sum(axis=1)
             ops += o * p + 2 * o
         self.s *= self.a
         ops += 1
@@ -175,12 +223,10 @@ class SpikeCodingNetwork:
         V = self.V0
         if u is not None:
             # 2. error feedback: relax V toward D^T e - mu' r with gain g
-            u_arr = np.asarray(u, dtype=float)
-            if u_arr.shape != (o,) or not np.all(np.isfinite(u_arr)):
-                raise ValueError(f"u: must be {o} finite numbers (got {u!r})")
+            u_arr = _finite_vector(u, o)
             e = u_arr - self.s * self.uhb
-            V = self._materialise()
-            target = self.D.T @ e
+            el = e.tolist()
+            V, target = self._materialise_with(el)
             ops += 2 * o + 2 * n * o + n
             if self.mu_c:
                 target -= self.mu_c * (self.s * self.rb)
@@ -190,42 +236,59 @@ class SpikeCodingNetwork:
             v_live = True
             # 3. eq. 3, factored: Omega_s += eta dt (D^T e) psi^T  <=>  W += eta dt e psi^T
             ops += 2 * o + 1
-            if float(e @ e) > self.params.error_threshold ** 2:
+            ee = 0.0
+            for x in el:
+                ee = ee + x * x
+            if ee > self.err_thr2:
                 if psi is None:
                     psi = np.tanh(s0 * self.xb + self.theta)
                     ops += 3 * p
-                self.W += np.outer(self.learn_rate * e, psi)
+                self.W += (self.learn_rate * e)[:, None] * psi  # np.outer, elementwise
                 ops += o + 2 * o * p
                 self.weight_updates += 1
                 self.learned = True
-        elif self.rho <= 0.0 or self.learned:
+        elif self.rho <= 0.0 or learned:
             # rho <= 0: the spike cap left neurons above threshold; else an exact bound on V - T
             if self.rho > 0.0:
                 ops += 2 * o + 1
-            if self.rho <= 0.0 or float(self.Q @ self.Q) >= self.rho * self.rho:
+                qq = 0.0
+                for x in Q.tolist():
+                    qq = qq + x * x
+            if self.rho <= 0.0 or qq >= self.rho * self.rho:
                 V = self._materialise()
                 ops += n * o + 2 * n
                 v_live = True
         # 4. greedy spiking, one neuron at a time
-        fired: list[int] = []
+        fired = _NO_SPIKES
         if v_live:
-            T, Of, M, D = self.T, self.Omega_f, self.M, self.D
-            while len(fired) < self.max_spikes:
+            T = self.T
+            if self.max_spikes > 0:
                 diff = V - T
-                i = int(np.argmax(diff))
+                i = int(diff.argmax())
                 ops += 2 * n
-                if diff[i] <= 0.0:
-                    break
-                inv = 1.0 / self.s
-                self.rb[i] += inv
-                self.xb += inv * M[i]
-                self.uhb += inv * D[:, i]
-                V -= Of[:, i]
-                ops += 2 + p + o + n
-                fired.append(i)
+            if self.max_spikes > 0 and diff[i] > 0.0:
+                fired_l: list[int] = []
+                M, D, G, mu_c = self.M, self.D, self.G, self.mu_c
+                while True:
+                    inv = 1.0 / self.s
+                    self.rb[i] += inv
+                    self.xb += inv * M[i]
+                    self.uhb += inv * D[:, i]
+                    V -= G[i]  # Omega_f[:, i] = D^T D_i + mu' e_i
+                    V[i] -= mu_c
+                    ops += 2 + p + o + n
+                    fired_l.append(i)
+                    if len(fired_l) >= self.max_spikes:
+                        break
+                    diff = V - T
+                    i = int(diff.argmax())
+                    ops += 2 * n
+                    if diff[i] <= 0.0:
+                        break
+                fired = np.array(fired_l, dtype=np.int64)
             self.V0, self.c = V, 1.0
             self.Q = np.zeros(o)
-            self.rho = float(np.min(np.minimum(self.T, self.T - V) / self.d_norm))
+            self.rho = float((np.minimum(T, T - V) / self.d_norm).min())
             ops += 4 * n
         if self.s < _RENORM_BELOW:
             self.rb *= self.s
@@ -234,16 +297,32 @@ class SpikeCodingNetwork:
             self.s = 1.0
             ops += n + p + o
         self.steps += 1
-        self.fired_last_step = np.asarray(fired, dtype=np.int64)
-        self.spikes_last_step = len(fired)
-        self.spikes_total += len(fired)
+        self.fired_last_step = fired
+        k = fired.size
+        self.spikes_last_step = k
+        self.spikes_total += k
         self.ops_last_step = ops
         self.ops_total += ops
         return self.s * self.uhb
 
     def _materialise(self) -> np.ndarray:
         """V = c V0 + D^T Q as a fresh array (the caller counts the ops)."""
-        return self.c * self.V0 + self.D.T @ self.Q
+        out = self.c * self.V0
+        out += self._dtx(self.Q.tolist())
+        return out
+
+    def _materialise_with(self, e: list[float]) -> tuple[np.ndarray, np.ndarray]:
+        """(c V0 + D^T Q, D^T e): the two D^T products of a reference step in one pass over D
+        (column 0 of an (N, 2) accumulator is D^T Q, column 1 D^T e; the same per-element sums
+        as `_dtx`)."""
+        x = np.array([self.Q.tolist(), e])  # (2, n_out)
+        rows = self._rows
+        acc = rows[0][:, None] * x[:, 0]
+        for k in range(1, len(rows)):
+            acc += rows[k][:, None] * x[:, k]
+        out = self.c * self.V0
+        out += acc[:, 0]
+        return out, acc[:, 1].copy()
 
     # ------------------------------------------------------------------ checkpoints
 
@@ -272,10 +351,7 @@ class SpikeCodingNetwork:
             setattr(self, k, int(d[k]))  # type: ignore[call-overload]
         self.learned = bool(d["learned"])
         self.fired_last_step = np.array(d.get("fired_last_step", []), dtype=np.int64)
-        # derived from D
-        self.T = 0.5 * (np.einsum("ij,ij->j", self.D, self.D) + self.nu_c + self.mu_c)
-        self.Omega_f = self.D.T @ self.D + self.mu_c * np.eye(self.n)
-        self.d_norm = np.sqrt(np.einsum("ij,ij->j", self.D, self.D))
+        self._derive()  # derived from D
 
 
 class LiteralSpikeCodingNetwork:

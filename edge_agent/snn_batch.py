@@ -1,0 +1,319 @@
+"""M independent spike-coding networks (eq. 1-3) stepped together in array operations.
+
+`SpikeCodingNetworkBatch` holds M networks with the same `SNN` parameters but their own seeds,
+hence their own D, M, theta, weights and state, and steps all of them with one set of numpy
+calls: per step a few dozen calls in all instead of a few dozen per network, so the per-network
+cost falls roughly as 1/M until the arithmetic dominates (`neurotwin bench`).
+
+Exactness. Row m of the batch follows network m of `edge_agent.snn.SpikeCodingNetwork` operation
+for operation: the same lazy state (r = s rb, M^T r = s xb, D r = s uhb, V = c V0 + D^T Q), the
+same branch decisions per row (reference or not, learned or not, the exact materialisation bound,
+greedy spiking one neuron at a time, the spike cap, the renormalisation), the same elementwise
+sums in the same order (``D^T x = sum_k D[k] x_k``, ``W psi = (W * psi).sum(-1)``,
+``|x|^2 = x_0^2 + x_1^2 + ...``; the fast-weight column of a spike ``D^T D_i`` is formed on the
+fly, not stored) and the same operation counts. Hence M separate `SpikeCodingNetwork`s and one
+batch of M give the same numbers (`tests/test_snn_batch.py` checks bit-for-bit equality of
+u_hat, every state array and every counter, with no tolerance).
+
+Use (an edge host running several agents in one process)::
+
+    batch = SpikeCodingNetworkBatch(scenario.snn, scenario.dt, [snn_seed(scenario, uid) for uid in ids])
+    u = np.zeros((len(ids), 3)); got = np.zeros(len(ids), dtype=bool)
+    ...                                  # fill the rows of the agents whose reference arrived
+    u_hat = batch.step(u, got)           # (M, 3); rows without a reference ignore u
+    batch.spikes_last_step[m], batch.fired(m), batch.weight_updates[m], batch.ops_total[m]
+    batch.network(m)                     # a SpikeCodingNetwork with row m's state (checkpoints, reports)
+
+Memory per network is D, M, theta and the state, ~ (n_out N + N P + 6 N) floats (~45 kB at
+N = 150, P = 30): no N x N fast-weight matrix.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from common.scenario import SNN
+from edge_agent.snn import _RENORM_BELOW, SpikeCodingNetwork, _costs, _draw
+
+
+class SpikeCodingNetworkBatch:
+    """M `SpikeCodingNetwork`s with shared parameters, stepped together (see the module docstring)."""
+
+    def __init__(self, params: SNN, dt: float, seeds: Sequence[int | Sequence[int]], n_out: int = 3,
+                 max_spikes_per_step: int | None = None, literal_costs: bool = False) -> None:
+        if dt <= 0:
+            raise ValueError(f"dt: must be > 0 (got {dt})")
+        if n_out < 1:
+            raise ValueError(f"n_out: must be >= 1 (got {n_out})")
+        if len(seeds) < 1:
+            raise ValueError("seeds: need at least one network")
+        self.params, self.dt, self.n_out = params, float(dt), int(n_out)
+        self.m = len(seeds)
+        n = self.n = params.neurons
+        p = self.p = params.dendrites
+        self.literal_costs = literal_costs
+        drawn = [_draw(params, n_out, s) for s in seeds]
+        self.D = np.stack([d for d, _, _ in drawn])  # (M, n_out, N)
+        self.Mden = np.stack([m for _, m, _ in drawn])  # (M, N, P): the dendritic matrices M
+        self.theta = np.stack([t for _, _, t in drawn])  # (M, P)
+        self.nu_c, self.mu_c = _costs(params, dt, literal_costs)
+        self._derive()
+        self.a = math.exp(-params.lam * dt)
+        self.g = 1.0 - math.exp(-params.k * dt)
+        self.learn_rate = params.eta * dt
+        self.err_thr2 = params.error_threshold ** 2
+        self.max_spikes = n if max_spikes_per_step is None else int(max_spikes_per_step)
+        mm = self.m
+        self.s = np.ones(mm)
+        self.rb = np.zeros((mm, n))
+        self.xb = np.zeros((mm, p))
+        self.uhb = np.zeros((mm, n_out))
+        self.c = np.ones(mm)
+        self.V0 = np.zeros((mm, n))
+        self.Q = np.zeros((mm, n_out))
+        self.rho = (self.T / self.d_norm).min(axis=1)
+        self.W = np.zeros((mm, n_out, p))
+        self.learned = np.zeros(mm, dtype=bool)
+        self.steps = 0
+        self.spikes_total = np.zeros(mm, dtype=np.int64)
+        self.spikes_last_step = np.zeros(mm, dtype=np.int64)
+        self.weight_updates = np.zeros(mm, dtype=np.int64)
+        self.ops_total = np.zeros(mm, dtype=np.int64)
+        self.ops_last_step = np.zeros(mm, dtype=np.int64)
+        self._fired_rows = np.zeros(0, dtype=np.int64)
+        self._fired_neurons = np.zeros(0, dtype=np.int64)
+
+    def _derive(self) -> None:
+        """T and |D_i| of every row (the same expressions as `SpikeCodingNetwork`)."""
+        self.T = np.stack([0.5 * (np.einsum("ij,ij->j", d, d) + self.nu_c + self.mu_c) for d in self.D])
+        self.d_norm = np.stack([np.sqrt(np.einsum("ij,ij->j", d, d)) for d in self.D])
+
+    def _derive_row(self, m: int) -> None:
+        d = self.D[m]
+        self.T[m] = 0.5 * (np.einsum("ij,ij->j", d, d) + self.nu_c + self.mu_c)
+        self.d_norm[m] = np.sqrt(np.einsum("ij,ij->j", d, d))
+
+    # ------------------------------------------------------------------ building and views
+
+    @classmethod
+    def from_networks(cls, nets: Sequence[SpikeCodingNetwork]) -> SpikeCodingNetworkBatch:
+        """A batch holding copies of the given networks' weights and state (same params and dt)."""
+        if not nets:
+            raise ValueError("from_networks: need at least one network")
+        first = nets[0]
+        for net in nets[1:]:
+            if net.params != first.params or net.dt != first.dt or net.n_out != first.n_out or (
+                    net.max_spikes != first.max_spikes or (net.nu_c, net.mu_c) != (first.nu_c, first.mu_c)):
+                raise ValueError("from_networks: the networks must share params, dt, n_out and costs")
+        batch = cls(first.params, first.dt, [0] * len(nets), first.n_out, first.max_spikes)
+        batch.nu_c, batch.mu_c = first.nu_c, first.mu_c  # literal or scaled costs, as the networks have
+        for m, net in enumerate(nets):
+            batch.load_state_dict(m, net.state_dict())
+        return batch
+
+    def state_dict(self, m: int) -> dict[str, np.ndarray | int | float]:
+        """Row ``m`` as a `SpikeCodingNetwork.state_dict` (load it into a single network to resume)."""
+        d: dict[str, np.ndarray | int | float] = {
+            "D": self.D[m].copy(), "M": self.Mden[m].copy(), "theta": self.theta[m].copy(),
+            "rb": self.rb[m].copy(), "xb": self.xb[m].copy(), "uhb": self.uhb[m].copy(),
+            "V0": self.V0[m].copy(), "Q": self.Q[m].copy(), "W": self.W[m].copy(),
+            "s": float(self.s[m]), "c": float(self.c[m]), "rho": float(self.rho[m]),
+            "steps": int(self.steps), "spikes_total": int(self.spikes_total[m]),
+            "spikes_last_step": int(self.spikes_last_step[m]), "weight_updates": int(self.weight_updates[m]),
+            "ops_total": int(self.ops_total[m]), "ops_last_step": int(self.ops_last_step[m]),
+            "learned": int(self.learned[m]), "fired_last_step": self.fired(m),
+        }
+        return d
+
+    def load_state_dict(self, m: int, d: dict[str, np.ndarray | int | float]) -> None:
+        """Set row ``m`` from a `SpikeCodingNetwork.state_dict` (its step counter must match the batch's
+        unless the batch has not stepped yet)."""
+        for key, arr_name in (("D", "D"), ("M", "Mden"), ("theta", "theta"), ("rb", "rb"), ("xb", "xb"),
+                              ("uhb", "uhb"), ("V0", "V0"), ("Q", "Q"), ("W", "W")):
+            arr = np.array(d[key], dtype=float)
+            target = getattr(self, arr_name)
+            if arr.shape != target.shape[1:]:
+                raise ValueError(f"state_dict[{key!r}]: shape {arr.shape} != {target.shape[1:]}")
+            target[m] = arr
+        for key in ("s", "c", "rho"):
+            getattr(self, key)[m] = float(d[key])  # type: ignore[arg-type]
+        for key in ("spikes_total", "spikes_last_step", "weight_updates", "ops_total", "ops_last_step"):
+            getattr(self, key)[m] = int(d[key])  # type: ignore[call-overload]
+        self.learned[m] = bool(d["learned"])
+        self.steps = int(d["steps"])  # type: ignore[call-overload]
+        self._derive_row(m)
+
+    def network(self, m: int) -> SpikeCodingNetwork:
+        """A standalone `SpikeCodingNetwork` with row ``m``'s weights and state."""
+        net = SpikeCodingNetwork(self.params, self.dt, self.n_out, seed=0, max_spikes_per_step=self.max_spikes)
+        net.nu_c, net.mu_c = self.nu_c, self.mu_c
+        net.load_state_dict(self.state_dict(m))
+        return net
+
+    @property
+    def u_hat(self) -> np.ndarray:
+        return self.s[:, None] * self.uhb
+
+    def fired(self, m: int) -> np.ndarray:
+        """Neuron indices network ``m`` fired in the last step, in firing order."""
+        return self._fired_neurons[self._fired_rows == m]
+
+    @property
+    def fired_last_step(self) -> list[np.ndarray]:
+        return [self.fired(m) for m in range(self.m)]
+
+    def dense_ann_ops_per_step(self) -> int:
+        n, p, o = self.n, self.p, self.n_out
+        return n * o + n * n + 2 * n * p + o * n + n
+
+    # ------------------------------------------------------------------ dynamics
+
+    def _dtx(self, rows: np.ndarray | slice, x: np.ndarray) -> np.ndarray:
+        """D^T x for the given rows: sum_k D[rows, k] x[:, k] in order k = 0, 1, ... ((k, N))."""
+        D = self.D[rows]
+        acc = D[:, 0, :] * x[:, 0, None]
+        for k in range(1, self.n_out):
+            acc += D[:, k, :] * x[:, k, None]
+        return acc
+
+    def step(self, u: np.ndarray | None = None, mask: np.ndarray | None = None) -> np.ndarray:
+        """Advance every network by one dt. ``u`` (M, n_out): the references; ``mask`` (M,) bool:
+        which rows got one this step (default: every row if ``u`` is given, none if it is None).
+        Rows outside ``mask`` ignore their ``u`` (may be NaN). Returns u_hat (M, n_out)."""
+        o, n, p, mm = self.n_out, self.n, self.p, self.m
+        ops = np.zeros(mm, dtype=np.int64)
+        if u is not None:
+            u = np.asarray(u, dtype=float)
+            if u.shape != (mm, o):
+                raise ValueError(f"u: must have shape ({mm}, {o}) (got {u.shape})")
+            ref = np.ones(mm, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+            if ref.shape != (mm,):
+                raise ValueError(f"mask: must have shape ({mm},) (got {ref.shape})")
+            R = np.flatnonzero(ref)
+            if R.size and not np.isfinite(u[R]).all():
+                raise ValueError("u: the references must be finite numbers")
+        else:
+            ref = np.zeros(mm, dtype=bool)
+            R = np.zeros(0, dtype=np.intp)
+        learned0 = self.learned.copy()
+        L = np.flatnonzero(learned0)
+        s0 = self.s.copy()
+        # 1. learned slow drive and the leak
+        psi = np.empty((mm, p)) if L.size else None
+        if L.size:
+            psi[L] = np.tanh(s0[L, None] * self.xb[L] + self.theta[L])
+            ops[L] += 3 * p
+        self.c *= self.a
+        self.Q *= self.a
+        ops += 1 + o
+        if L.size:
+            self.Q[L] += self.dt * (self.W[L] * psi[L][:, None, :]).sum(axis=-1)
+            ops[L] += o * p + 2 * o
+        self.s *= self.a
+        ops += 1
+        # 2-3. reference rows: error feedback and learning
+        if R.size:
+            e = u[R] - self.s[R, None] * self.uhb[R]
+            VR = self.c[R, None] * self.V0[R]
+            VR += self._dtx(R, self.Q[R])
+            target = self._dtx(R, e)
+            ops[R] += 2 * o + 2 * n * o + n
+            if self.mu_c:
+                target -= self.mu_c * (self.s[R, None] * self.rb[R])
+                ops[R] += 2 * n
+            VR += self.g * (target - VR)
+            ops[R] += 2 * n + 2 * o + 1
+            self.V0[R] = VR
+            ee = np.zeros(R.size)
+            for k in range(o):
+                ee = ee + e[:, k] * e[:, k]
+            upd = ee > self.err_thr2
+            U = R[upd]
+            if U.size:
+                if psi is None:
+                    psi = np.empty((mm, p))
+                need = U[~learned0[U]]
+                if need.size:
+                    psi[need] = np.tanh(s0[need, None] * self.xb[need] + self.theta[need])
+                    ops[need] += 3 * p
+                self.W[U] += (self.learn_rate * e[upd])[:, :, None] * psi[U][:, None, :]
+                ops[U] += o + 2 * o * p
+                self.weight_updates[U] += 1
+                self.learned[U] = True
+        # other rows: materialise when a spike is possible (exact bound) or the cap left one pending
+        cand = ~ref & ((self.rho <= 0.0) | learned0)
+        mat = np.zeros(mm, dtype=bool)
+        if cand.any():
+            pos = cand & (self.rho > 0.0)
+            ops[pos] += 2 * o + 1
+            qq = np.zeros(mm)
+            for k in range(o):
+                qq = qq + self.Q[:, k] * self.Q[:, k]
+            mat = cand & ((self.rho <= 0.0) | (qq >= self.rho * self.rho))
+            X = np.flatnonzero(mat)
+            if X.size:
+                VX = self.c[X, None] * self.V0[X]
+                VX += self._dtx(X, self.Q[X])
+                self.V0[X] = VX
+                ops[X] += n * o + 2 * n
+        live = np.flatnonzero(ref | mat)
+        # 4. greedy spiking, one neuron per network at a time
+        rows_log: list[np.ndarray] = []
+        neurons_log: list[np.ndarray] = []
+        if live.size:
+            T = self.T
+            if self.max_spikes > 0:
+                act = live
+                diff = self.V0[act] - T[act]
+                i = diff.argmax(axis=1)
+                ops[act] += 2 * n
+                go = diff[np.arange(act.size), i] > 0.0
+                act, i = act[go], i[go]
+                count = 0
+                while act.size:
+                    inv = 1.0 / self.s[act]
+                    self.rb[act, i] += inv
+                    self.xb[act] += inv[:, None] * self.Mden[act, i]
+                    self.uhb[act] += inv[:, None] * self.D[act, :, i]
+                    self.V0[act] -= self._dtx(act, self.D[act, :, i])  # D^T D_i
+                    self.V0[act, i] -= self.mu_c
+                    ops[act] += 2 + p + o + n
+                    rows_log.append(act)
+                    neurons_log.append(i)
+                    count += 1  # every row still in the loop has fired `count` spikes this step
+                    if count >= self.max_spikes:
+                        break
+                    diff = self.V0[act] - T[act]
+                    i = diff.argmax(axis=1)
+                    ops[act] += 2 * n
+                    go = diff[np.arange(act.size), i] > 0.0
+                    act, i = act[go], i[go]
+            self.c[live] = 1.0
+            self.Q[live] = 0.0
+            self.rho[live] = (np.minimum(T[live], T[live] - self.V0[live]) / self.d_norm[live]).min(axis=1)
+            ops[live] += 4 * n
+        small = np.flatnonzero(self.s < _RENORM_BELOW)
+        if small.size:
+            sc = self.s[small, None]
+            self.rb[small] *= sc
+            self.xb[small] *= sc
+            self.uhb[small] *= sc
+            self.s[small] = 1.0
+            ops[small] += n + p + o
+        self.steps += 1
+        if rows_log:
+            rows = np.concatenate(rows_log)
+            neurons = np.concatenate(neurons_log)
+            order = np.argsort(rows, kind="stable")
+            self._fired_rows, self._fired_neurons = rows[order].astype(np.int64), neurons[order].astype(np.int64)
+            self.spikes_last_step = np.bincount(rows, minlength=mm).astype(np.int64)
+        else:
+            self._fired_rows = self._fired_neurons = np.zeros(0, dtype=np.int64)
+            self.spikes_last_step = np.zeros(mm, dtype=np.int64)
+        self.spikes_total += self.spikes_last_step
+        self.ops_last_step = ops
+        self.ops_total += ops
+        return self.s[:, None] * self.uhb
