@@ -2,9 +2,10 @@
 (eq. 7-10) and reference schedule. No I/O: the cloud service and the in-process sim both drive it.
 
 Membership: the core controls the UAVs in ``active`` only. A UAV that leaves (its edge vanished)
-is dropped from the control law and the CVT is re-planned for the rest (`FormationPlan.replan`);
-its twin is frozen where it was. A UAV that comes back is re-anchored to its telemetry and taken
-back into the CVT.
+is no longer controlled and the CVT is re-planned for the rest (`FormationPlan.replan`); its twin
+is frozen where it was last seen and stays in the collision-avoidance term as a neighbour to keep
+clear of (a UAV whose flight computer died hovers or lands there). A UAV that comes back is
+re-anchored to its telemetry and taken back into the CVT.
 """
 
 from __future__ import annotations
@@ -61,13 +62,11 @@ class CloudCore:
         t = step * sc.dt
         targets = self.plan.targets(t)
         v_ref = self.plan.velocity(t)
-        if self.active.all():
-            u = control_law(self.twin.p, self.twin.v, targets, v_ref, sc.control, sc.obstacles)
-        else:
-            u = np.zeros_like(self.twin.p)
-            a = self.active
-            if a.any():
-                u[a] = control_law(self.twin.p[a], self.twin.v[a], targets[a], v_ref, sc.control, sc.obstacles)
+        u = control_law(self.twin.p, self.twin.v, targets, v_ref, sc.control, sc.obstacles)
+        if not self.active.all():
+            # a UAV that left stays in the law as a frozen neighbour (its last known position is
+            # avoided like any other UAV), but is not controlled
+            u[~self.active] = 0.0
         send = self.schedule.select(step, u, self.active)
         self.twin.step(u, sc.dt)
         return CloudStep(step=step, u=u, targets=targets, send=send)

@@ -25,7 +25,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,6 +42,8 @@ from deploy.sim import LinkCounters, SimResult
 START_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
 TICK_WINDOW = 8  # ticks the clock may send ahead of the slowest edge
+RESEND_S = 1.0  # a tick not done after this long is sent again (answered from the services' caches)
+LEASE_MS = 2000  # Zenoh lease of every session: a frozen (SIGSTOP) process is seen gone after ~2 s
 
 
 class FleetError(RuntimeError):
@@ -73,7 +75,7 @@ class ProcessGroup:
     def start(self, name: str, argv: list[str]) -> ManagedProcess:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
-        with open(log_path, "wb") as log:
+        with open(log_path, "ab") as log:  # append: a restarted process keeps its predecessor's log
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True)
@@ -82,6 +84,12 @@ class ProcessGroup:
         return proc
 
     stopping: bool = False  # set once the stop tick is out: services then exit 0 by themselves
+    recorder: FleetRecorder | None = None
+
+    def get(self, name: str) -> ManagedProcess | None:
+        """The newest process started under ``name``."""
+        found = [p for p in self.procs if p.name == name]
+        return found[-1] if found else None
 
     def deaths(self) -> list[ManagedProcess]:
         """Processes that exited without being told to."""
@@ -123,6 +131,9 @@ class FleetRecorder:
         self.stats = DecodeStats()
         self.cond = threading.Condition()
         self.state_seen: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}  # uav -> state seqs
+        self.alive_before_router: set[str] = set()
+        self.modes: list[tuple[int, int, int]] = []  # (uav, end step, mode) from each telemetry batch
+        self.state_fates: set[tuple[int, int]] = set()  # (uav, seq) of telemetry chaos did not deliver
         self.log_steps: dict[int, int] = {i: 0 for i in range(1, n + 1)}  # steps of flight log received
         self.cloud_steps = 0  # steps of cloud record received
         self.summaries: dict[int, harness.EdgeSummary] = {}
@@ -134,6 +145,7 @@ class FleetRecorder:
             transport.subscribe(protocol.refs_wildcard(fleet), self._on_ref),
             transport.subscribe(harness.cloud_record_key(fleet), self._on_cloud_record),
             transport.subscribe(harness.edge_summary_key(fleet, "*"), self._on_summary),
+            transport.subscribe(harness.fate_key(fleet), self._on_fate),
             transport.watch_liveliness(protocol.fleet_prefix(fleet) + "/**", self._on_alive),
         ]
 
@@ -160,6 +172,7 @@ class FleetRecorder:
             self.counters.state_msgs[b.uav - 1] += 1
             self.counters.state_bytes[b.uav - 1] += len(payload)
             self.state_seen[b.uav].add(b.seq)
+            self.modes.append((b.uav, b.step0 + b.n, MODE_CODES[b.mode]))
             self.cond.notify_all()
 
     def _on_log(self, key: str, payload: bytes) -> None:
@@ -173,7 +186,6 @@ class FleetRecorder:
             rec.edge_v[k0:k0 + n + 1, i] = b.v
             rec.u_hat[k0:k0 + n, i] = b.u_hat
             rec.spikes[k0:k0 + n, i] = b.spikes
-            rec.mode[k0:k0 + n, i] = MODE_CODES[b.mode]
             self.log_steps[b.uav] += n
             self.cond.notify_all()
 
@@ -190,6 +202,13 @@ class FleetRecorder:
             rec.ref_sent[k0:k0 + n] = c.sent
             self.cloud_steps += n
             self.cond.notify_all()
+
+    def _on_fate(self, key: str, payload: bytes) -> None:
+        note = self.stats.decode(harness.decode_fate, payload)
+        if note is not None and note.kind == "state":
+            with self.cond:
+                self.state_fates.add((note.uav, note.seq))
+                self.cond.notify_all()
 
     def _on_summary(self, key: str, payload: bytes) -> None:
         s = self.stats.decode(harness.decode_edge_summary, payload)
@@ -211,6 +230,17 @@ class FleetRecorder:
                 if not ready():
                     procs.check()
 
+    def fill_modes(self) -> None:
+        """Per-step modes from the telemetry (each batch's worst mode for its steps); steps with no
+        telemetry and no position are ``down``."""
+        rec = self.record
+        last = {u: 0 for u in self.state_seen}
+        for uav, end, mode in sorted(self.modes):
+            start = max(last[uav], end - self.scenario.schedule.period)  # a batch is at most `period` steps
+            rec.mode[start:end, uav - 1] = mode
+            last[uav] = end
+        rec.mode[np.isnan(rec.edge_p[1:, :, 0])] = MODE_CODES["down"]
+
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
@@ -218,6 +248,38 @@ class FleetRecorder:
 
 def python_argv(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
+
+
+@dataclass(frozen=True)
+class PlannedFault:
+    """A process fault the launcher applies once ``step`` steps are done: ``kill`` (SIGKILL),
+    ``pause`` (SIGSTOP), ``resume`` (SIGCONT) or ``restart`` (kill if running, start again) of
+    ``cloud``, ``router`` or ``edge:<id>``. (`chaos.experiment.ProcessFault` has the same fields.)"""
+
+    step: int
+    action: str
+    target: str
+
+
+def _proc_name(target: str) -> str:
+    return target.replace("edge:", "edge")
+
+
+def _members(rec: FleetRecorder, fleet: str, ids: list[int]) -> tuple[list[int], bool]:
+    """The clock's liveliness view: UAVs whose edge is up, and whether the cloud is."""
+    with rec.cond:
+        alive = set(rec.alive)
+    return [u for u in ids if protocol.uav_alive_key(fleet, u) in alive], protocol.cloud_alive_key(fleet) in alive
+
+
+def _tokens_of(target: str, fleet: str, ids: list[int], rec: FleetRecorder) -> set[str]:
+    """Liveliness tokens that show ``target`` is back (the router: every token alive before)."""
+    if target == "cloud":
+        return {protocol.cloud_alive_key(fleet)}
+    if target == "router":
+        with rec.cond:
+            return set(rec.alive_before_router) or {protocol.cloud_alive_key(fleet)}
+    return {protocol.uav_alive_key(fleet, int(target.split(":", 1)[1]))}
 
 
 def run_fleet(
@@ -228,63 +290,114 @@ def run_fleet(
     fleet: str = "default",
     on_batch: Callable[[int, FleetRecorder], None] | None = None,
     log_level: str = "WARNING",
+    process_faults: Sequence[PlannedFault] = (),
+    chaos_plan: Path | None = None,
+    lease_ms: int = LEASE_MS,
 ) -> SimResult:
-    """Launch and run the whole fleet; returns the same result type as `deploy.sim.run_sim`."""
+    """Launch and run the whole fleet; returns the same result type as `deploy.sim.run_sim`.
+
+    ``process_faults`` are applied as the run reaches their step; ``chaos_plan`` (a chaos plan
+    TOML) makes every service's transport a `chaos.link.ChaosTransport`. Membership follows
+    liveliness: a dead edge is not waited for, a restarted one rejoins (from its checkpoint)."""
     protocol.validate_fleet(fleet)
     t0 = time.perf_counter()
     run_dir.mkdir(parents=True, exist_ok=True)
     scenario_path = run_dir / "scenario.toml"
     scenario_path.write_text(dumps(scenario), encoding="utf-8")
+    (run_dir / "checkpoints").mkdir(exist_ok=True)
     procs = ProcessGroup(run_dir / "logs")
     transport: ZenohTransport | None = None
     recorder: FleetRecorder | None = None
+    argv: dict[str, list[str]] = {}
+    ids = scenario.uav_ids
+    applied: list[dict] = []
     try:
         if connect is None:
             endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-            procs.start("router", python_argv("deploy.router", "--listen", endpoint))
+            argv["router"] = python_argv("deploy.router", "--listen", endpoint)
+            procs.start("router", argv["router"])
         else:
             endpoint = connect
         key_file = run_dir / "fleet.key"  # a fresh fleet key per run (mode 0600): the cloud signs, edges verify
         key_file.unlink(missing_ok=True)
         auth.write_key_file(key_file)
         common_args = ["--connect", endpoint, "--fleet", fleet, "--scenario-file", str(scenario_path),
-                       "--log-level", log_level, "--fleet-key-file", str(key_file)]
-        procs.start("cloud", python_argv("deploy.process", "cloud", *common_args))
-        for uav in scenario.uav_ids:
-            procs.start(f"edge{uav}", python_argv("deploy.process", "edge", "--uav", str(uav), *common_args))
-        transport = ZenohTransport.connect([endpoint])
+                       "--log-level", log_level, "--fleet-key-file", str(key_file), "--lease-ms", str(lease_ms)]
+        if chaos_plan is not None:
+            common_args += ["--chaos-plan", str(chaos_plan)]
+        argv["cloud"] = python_argv("deploy.process", "cloud", *common_args)
+        procs.start("cloud", argv["cloud"])
+        for uav in ids:
+            argv[f"edge{uav}"] = python_argv("deploy.process", "edge", "--uav", str(uav), *common_args,
+                                             "--checkpoint", str(run_dir / "checkpoints" / f"edge{uav}.npz"))
+            procs.start(f"edge{uav}", argv[f"edge{uav}"])
+        transport = ZenohTransport.connect([endpoint], lease_ms=lease_ms)
         recorder = FleetRecorder(transport, scenario, fleet)
-        wanted = {protocol.cloud_alive_key(fleet)} | {protocol.uav_alive_key(fleet, u) for u in scenario.uav_ids}
+        procs.recorder = recorder
+        wanted = {protocol.cloud_alive_key(fleet)} | {protocol.uav_alive_key(fleet, u) for u in ids}
         rec = recorder
         recorder.wait(lambda: wanted <= rec.alive, START_TIMEOUT_S, procs, "every service's liveliness token")
         t_start = time.perf_counter() - t0
 
         t1 = time.perf_counter()
         batches = batch_plan(scenario.schedule, scenario.steps)
-        ids = scenario.uav_ids
-        sent = 0
+        faults = sorted(process_faults, key=lambda f: f.step)
+        ticks: list[bytes] = []
+        members_of: list[list[int]] = []
         for j, (k0, n) in enumerate(batches):
             # ticks run ahead of the fleet by a window: the services' explicit waits (the cloud on
             # the telemetry a tick names, an edge on the cloud's manifest) keep the run
             # deterministic, and the clock is off the critical path
-            while sent < len(batches) and sent < j + TICK_WINDOW:
-                s0, sn = batches[sent]
-                need = {u: sent - 1 for u in ids} if sent > 0 else {}
-                transport.put(protocol.tick_key(fleet),
-                              protocol.Tick(seq=sent, step0=s0, n=sn, need_states=need).encode())
-                sent += 1
-            recorder.wait(lambda j=j: all(j in rec.state_seen[u] for u in ids),
-                          STEP_TIMEOUT_S, procs, f"tick {j} (steps {k0}..{k0 + n - 1})")
+            while len(ticks) < len(batches) and len(ticks) < j + TICK_WINDOW:
+                seq = len(ticks)
+                s0, sn = batches[seq]
+                members, cloud_up = _members(rec, fleet, ids)
+                before = set(members_of[seq - 1]) if seq > 0 else set()
+                need = {u: seq - 1 for u in members if u in before}
+                ticks.append(protocol.Tick(seq=seq, step0=s0, n=sn, need_states=need, active=tuple(members),
+                                           cloud_up=cloud_up).encode())
+                members_of.append(members)
+                transport.put(protocol.tick_key(fleet), ticks[seq])
+
+            def done(j: int = j) -> bool:
+                with rec.cond:
+                    alive = set(rec.alive)
+                return all(j in rec.state_seen[u] or (u, j) in rec.state_fates
+                           or protocol.uav_alive_key(fleet, u) not in alive for u in members_of[j])
+
+            waited = 0.0
+            while True:  # a lost tick (router restart) is re-sent; services answer a repeat
+                try:
+                    recorder.wait(done, RESEND_S, procs, f"tick {j}")
+                    break
+                except FleetError as exc:
+                    if "timed out" not in str(exc) or waited >= STEP_TIMEOUT_S:
+                        raise FleetError(f"{exc} (steps {k0}..{k0 + n - 1}, waited {waited:g} s)") from None
+                    waited += RESEND_S
+                    for payload in ticks[j:]:
+                        transport.put(protocol.tick_key(fleet), payload)
             recorder.steps_done = k0 + n
+            while faults and faults[0].step <= k0 + n:
+                fault = faults.pop(0)
+                applied.append(apply_process_fault(procs, argv, fault, k0 + n))
+                if fault.action in ("restart", "resume"):
+                    # in lockstep a restart takes no simulated time: wait until it is back
+                    back = _tokens_of(fault.target, fleet, ids, rec)
+                    recorder.wait(lambda back=back: back <= rec.alive, START_TIMEOUT_S, procs,
+                                  f"{fault.target} to come back after {fault.action}")
             if on_batch is not None:
                 on_batch(k0 + n, recorder)
         procs.stopping = True
-        transport.put(protocol.tick_key(fleet),
-                      protocol.Tick(seq=len(batches), step0=scenario.steps, n=0, stop=True).encode())
+        stop_tick = protocol.Tick(seq=len(batches), step0=scenario.steps, n=0, stop=True).encode()
+        transport.put(protocol.tick_key(fleet), stop_tick)
         steps = scenario.steps
-        recorder.wait(lambda: len(rec.summaries) == len(ids) and rec.cloud_steps >= steps
-                      and all(rec.log_steps[u] >= steps for u in ids),
-                      STEP_TIMEOUT_S, procs, "the edges' summaries and the flight records")
+        final_members, _ = _members(rec, fleet, ids)
+        recorder.wait(lambda: all(u in rec.summaries for u in final_members), STEP_TIMEOUT_S, procs,
+                      "the edges' summaries")
+        # the flight records: complete, or (after faults) as complete as they will get
+        with contextlib.suppress(FleetError):
+            recorder.wait(lambda: rec.cloud_steps >= steps and all(rec.log_steps[u] >= steps for u in final_members),
+                          1.0 if applied else STEP_TIMEOUT_S, procs, "the flight records")
         t_step = time.perf_counter() - t1
     finally:
         if recorder is not None:
@@ -293,14 +406,45 @@ def run_fleet(
             transport.close()
         procs.stop_all()
 
-    sums = [recorder.summaries[u] for u in ids]
+    recorder.fill_modes()
+    record = recorder.record
+    sums = [recorder.summaries[u] for u in ids if u in recorder.summaries]
     raster_parts = [np.column_stack([s.raster_steps, np.full(len(s.raster_steps), s.uav), s.raster_neurons])
                     for s in sums if len(s.raster_steps)]
     raster = np.concatenate(raster_parts) if raster_parts else np.zeros((0, 3), dtype=np.int64)
+    by_id = {s.uav: s for s in sums}
     return SimResult(
-        record=recorder.record, counters=recorder.counters, raster=raster,
-        neurons=[s.neurons for s in sums], weight_updates=[s.weight_updates for s in sums],
-        snn_ops=[s.snn_ops for s in sums], ann_ops_per_step=[s.ann_ops_per_step for s in sums],
+        record=record, counters=recorder.counters, raster=raster,
+        neurons=[scenario.snn.neurons] * len(ids),
+        weight_updates=[by_id[u].weight_updates if u in by_id else 0 for u in ids],
+        snn_ops=[by_id[u].snn_ops if u in by_id else 0 for u in ids],
+        ann_ops_per_step=[by_id[u].ann_ops_per_step if u in by_id else 0 for u in ids],
         timings={"startup_s": t_start, "stepping_s": t_step, "rejected": recorder.stats.rejected_total,
-                 "edge_rejected": sum(s.rejected for s in sums)},
+                 "edge_rejected": sum(s.rejected for s in sums), "process_faults": applied},
     )
+
+
+def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], fault: PlannedFault, step: int) -> dict:
+    """Apply one process fault now; returns what was done (for the chaos report)."""
+    name = _proc_name(fault.target)
+    if name not in argv:
+        raise FleetError(f"process fault on unknown target {fault.target!r} (known: {', '.join(sorted(argv))})")
+    proc = procs.get(name)
+    alive = proc is not None and proc.popen.poll() is None
+    if fault.target == "router" and fault.action in ("kill", "restart") and procs.recorder is not None:
+        with procs.recorder.cond:
+            procs.recorder.alive_before_router = set(procs.recorder.alive)
+    if fault.action in ("kill", "restart") and alive:
+        proc.planned_exit = True
+        os.killpg(proc.popen.pid, signal.SIGKILL)
+        proc.popen.wait(timeout=10)
+    elif fault.action == "pause" and alive:
+        os.killpg(proc.popen.pid, signal.SIGSTOP)
+    elif fault.action == "resume" and alive:
+        os.killpg(proc.popen.pid, signal.SIGCONT)
+    elif fault.action not in ("kill", "pause", "resume", "restart"):
+        raise FleetError(f"unknown process fault action {fault.action!r}")
+    if fault.action == "restart":
+        procs.start(name, argv[name])
+    return {"step": step, "planned_step": fault.step, "action": fault.action, "target": fault.target,
+            "t_s": time.time(), "was_alive": alive}

@@ -54,5 +54,28 @@ def load_checkpoint(path: str | Path, core: EdgeCore, keep_velocity: bool = Fals
         return {"step": int(data["step"]), "last_ref_seq": int(data["last_ref_seq"])}
 
 
+def save_plant(path: str | Path, core: EdgeCore) -> None:
+    """Write the plant's state (p, v) next to the checkpoint, every batch, atomically (no fsync).
+
+    This stands for the physical UAV, which outlives its flight computer: a restarted edge
+    resumes the SNN from the last checkpoint but the plant from where the UAV physically is."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        np.save(fh, np.concatenate([core.p, core.v]), allow_pickle=False)
+    os.replace(tmp, path)
+
+
+def load_plant(path: str | Path, core: EdgeCore) -> bool:
+    """Restore the plant position from ``save_plant``'s file, hovering (v = 0); False if none."""
+    path = Path(path)
+    if not path.exists():
+        return False
+    state = np.load(path, allow_pickle=False)
+    core.p = np.array(state[:3], dtype=float)
+    core.v = np.zeros(3)
+    return True
+
+
 def _scalar(a: np.ndarray) -> Any:
     return a.item() if a.ndim == 0 else np.array(a)

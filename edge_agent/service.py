@@ -15,7 +15,8 @@ tick's seq; it is also the acknowledgement). The full per-step flight log goes t
 Resilience: a tick seen again (the clock re-sends ticks after a loss) makes the edge re-send its
 telemetry for it; when the cloud's token (re)appears the edge re-sends its latest telemetry (a
 restarted cloud resumes from it); with a checkpoint path the edge saves its SNN and plant state
-atomically every ``CHECKPOINT_EVERY`` steps and a restarted edge resumes from it.
+atomically every ``CHECKPOINT_EVERY`` steps and a restarted edge resumes from it (the plant from
+where the physical UAV is: a small plant-state file written every batch).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from common.records import MODE_CODES
 from common.scenario import Scenario
 from common.transport import Transport
 from edge_agent.agent import EdgeCore
-from edge_agent.checkpoint import load_checkpoint, save_checkpoint
+from edge_agent.checkpoint import load_checkpoint, load_plant, save_checkpoint, save_plant
 
 log = logging.getLogger("neurotwin.edge")
 
@@ -85,11 +86,14 @@ class EdgeService:
         self._log_seq = 0
         self._raster_steps: list[np.ndarray] = []
         self._raster_neurons: list[np.ndarray] = []
+        self._plant_file = Path(f"{checkpoint}.plant") if checkpoint is not None else None
         if checkpoint is not None and Path(checkpoint).exists():
             info = load_checkpoint(checkpoint, self.core)
             self.resumed_from = info["step"]
             self._last_ref_seq = info["last_ref_seq"]
-            log.warning("uav %d: resumed from checkpoint of step %d", uav_id, info["step"])
+            where = "where the UAV is" if load_plant(self._plant_file, self.core) else "the checkpointed position"
+            log.warning("uav %d: resumed the SNN from its checkpoint of step %d, the plant from %s", uav_id,
+                        info["step"], where)
         self._subs = [
             transport.subscribe(protocol.ref_key(fleet, uav_id), self._on_ref),
             transport.subscribe(protocol.tick_key(fleet), self._on_tick),
@@ -242,8 +246,10 @@ class EdgeService:
             self._log_u_hat[step0:end], self._log_spikes[step0:end] = u_hat, spikes
             if end - self._log_from >= LOG_CHUNK_STEPS:
                 self.flush_log(end)
-        if self.checkpoint is not None and (end // CHECKPOINT_EVERY) > (step0 // CHECKPOINT_EVERY):
-            save_checkpoint(self.checkpoint, core, end, self._last_ref_seq)
+        if self.checkpoint is not None:
+            save_plant(self._plant_file, core)
+            if (end // CHECKPOINT_EVERY) > (step0 // CHECKPOINT_EVERY):
+                save_checkpoint(self.checkpoint, core, end, self._last_ref_seq)
         return batch
 
     def flush_log(self, end: int) -> None:

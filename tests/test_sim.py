@@ -70,8 +70,8 @@ def test_cli_sim_writes_report(tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["schema"] == 1 and report["mode"] == "sim" and report["steps"] == 120
     assert len(report["uavs"]) == 6
-    assert REPORT_UAV_KEYS <= set(report["uavs"][0])
-    assert REPORT_FLEET_KEYS <= set(report["fleet"])
+    assert set(report["uavs"][0]) >= REPORT_UAV_KEYS
+    assert set(report["fleet"]) >= REPORT_FLEET_KEYS
     ref_b, state_b = baseline_sizes(load_builtin("flock6").with_steps(120))
     bw = report["fleet"]["bandwidth"]
     assert bw["baseline_msgs"] == 2 * 6 * 120
