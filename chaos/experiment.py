@@ -559,6 +559,16 @@ def _killed_on_purpose(process_faults: Sequence[ProcessFault]) -> set[str]:
     return {n for n, k in state.items() if k}
 
 
+def _target_text(t: Any) -> str:
+    if t.key is not None:
+        where = t.key
+    elif t.uavs is None:
+        where = "all"
+    else:
+        where = ("uav " if len(t.uavs) == 1 else "uavs ") + ",".join(map(str, sorted(t.uavs)))
+    return where if t.direction == "both" else f"{where} {t.direction}"
+
+
 def chaos_section(exp: Experiment, plan: ChaosPlan, process_faults: Sequence[ProcessFault], verdict: Verdict,
                   stats: Mapping[str, Any] | None, dt: float) -> dict[str, Any]:
     """The ``chaos`` section of a chaos run's report.json."""
@@ -569,7 +579,12 @@ def chaos_section(exp: Experiment, plan: ChaosPlan, process_faults: Sequence[Pro
         d["start_s"] = f.window.start * dt
         d["end_s"] = None if f.window.end is None else f.window.end * dt
         d["counts"] = per_fault.get(f.id, {})
+        d["target"] = _target_text(f.target)
         faults.append(d)
+    for d in disturbances(ChaosPlan(units="steps"), process_faults, 1 << 62):
+        what, _, target = d.cause.partition(" ")
+        faults.append({"kind": what, "target": target, "start": d.start, "end": d.end, "start_s": d.start * dt,
+                       "end_s": None if d.end is None else d.end * dt})
     return {
         "experiment": exp.name,
         "title": exp.title,
