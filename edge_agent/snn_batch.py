@@ -25,7 +25,9 @@ Use (an edge host running several agents in one process)::
     batch.network(m)                     # a SpikeCodingNetwork with row m's state (checkpoints, reports)
 
 Memory per network is D, M, theta and the state, ~ (n_out N + N P + 6 N) floats (~45 kB at
-N = 150, P = 30): no N x N fast-weight matrix.
+N = 150, P = 30), plus the N x N fast weights G = D^T D (180 kB at N = 150) while the batch's G
+fits ``FAST_WEIGHTS_BUDGET`` (``store_fast_weights=False`` forms each spike's column on the fly
+instead, with the same bits, ~1.5x slower active steps).
 """
 
 from __future__ import annotations
@@ -42,8 +44,12 @@ from edge_agent.snn import _RENORM_BELOW, SpikeCodingNetwork, _costs, _draw
 class SpikeCodingNetworkBatch:
     """M `SpikeCodingNetwork`s with shared parameters, stepped together (see the module docstring)."""
 
+    #: `store_fast_weights="auto"` keeps G = D^T D (M N^2 floats) up to this many bytes
+    FAST_WEIGHTS_BUDGET = 64 * 2**20
+
     def __init__(self, params: SNN, dt: float, seeds: Sequence[int | Sequence[int]], n_out: int = 3,
-                 max_spikes_per_step: int | None = None, literal_costs: bool = False) -> None:
+                 max_spikes_per_step: int | None = None, literal_costs: bool = False,
+                 store_fast_weights: bool | str = "auto") -> None:
         if dt <= 0:
             raise ValueError(f"dt: must be > 0 (got {dt})")
         if n_out < 1:
@@ -60,6 +66,10 @@ class SpikeCodingNetworkBatch:
         self.Mden = np.stack([m for _, m, _ in drawn])  # (M, N, P): the dendritic matrices M
         self.theta = np.stack([t for _, _, t in drawn])  # (M, P)
         self.nu_c, self.mu_c = _costs(params, dt, literal_costs)
+        if store_fast_weights == "auto":
+            store_fast_weights = self.m * n * n * 8 <= self.FAST_WEIGHTS_BUDGET
+        self.store_fast_weights = bool(store_fast_weights)
+        self.G: np.ndarray | None = None
         self._derive()
         self.a = math.exp(-params.lam * dt)
         self.g = 1.0 - math.exp(-params.k * dt)
@@ -90,16 +100,27 @@ class SpikeCodingNetworkBatch:
         """T and |D_i| of every row (the same expressions as `SpikeCodingNetwork`)."""
         self.T = np.stack([0.5 * (np.einsum("ij,ij->j", d, d) + self.nu_c + self.mu_c) for d in self.D])
         self.d_norm = np.stack([np.sqrt(np.einsum("ij,ij->j", d, d)) for d in self.D])
+        if self.store_fast_weights:
+            D = self.D
+            g = D[:, 0, :, None] * D[:, 0, None, :]  # G[m, i] = D_m^T D_m,i (the same sums as the single net)
+            for k in range(1, self.n_out):
+                g += D[:, k, :, None] * D[:, k, None, :]
+            self.G = g
 
     def _derive_row(self, m: int) -> None:
         d = self.D[m]
         self.T[m] = 0.5 * (np.einsum("ij,ij->j", d, d) + self.nu_c + self.mu_c)
         self.d_norm[m] = np.sqrt(np.einsum("ij,ij->j", d, d))
+        if self.G is not None:
+            g = d[0][:, None] * d[0]
+            for k in range(1, self.n_out):
+                g += d[k][:, None] * d[k]
+            self.G[m] = g
 
     # ------------------------------------------------------------------ building and views
 
     @classmethod
-    def from_networks(cls, nets: Sequence[SpikeCodingNetwork]) -> SpikeCodingNetworkBatch:
+    def from_networks(cls, nets: Sequence[SpikeCodingNetwork], **kwargs) -> SpikeCodingNetworkBatch:
         """A batch holding copies of the given networks' weights and state (same params and dt)."""
         if not nets:
             raise ValueError("from_networks: need at least one network")
@@ -108,7 +129,7 @@ class SpikeCodingNetworkBatch:
             if net.params != first.params or net.dt != first.dt or net.n_out != first.n_out or (
                     net.max_spikes != first.max_spikes or (net.nu_c, net.mu_c) != (first.nu_c, first.mu_c)):
                 raise ValueError("from_networks: the networks must share params, dt, n_out and costs")
-        batch = cls(first.params, first.dt, [0] * len(nets), first.n_out, first.max_spikes)
+        batch = cls(first.params, first.dt, [0] * len(nets), first.n_out, first.max_spikes, **kwargs)
         batch.nu_c, batch.mu_c = first.nu_c, first.mu_c  # literal or scaled costs, as the networks have
         for m, net in enumerate(nets):
             batch.load_state_dict(m, net.state_dict())
@@ -173,11 +194,15 @@ class SpikeCodingNetworkBatch:
 
     def _dtx(self, rows: np.ndarray | slice, x: np.ndarray) -> np.ndarray:
         """D^T x for the given rows: sum_k D[rows, k] x[:, k] in order k = 0, 1, ... ((k, N))."""
-        D = self.D[rows]
-        acc = D[:, 0, :] * x[:, 0, None]
+        D = self.D
+        acc = D[rows, 0, :] * x[:, 0, None]
         for k in range(1, self.n_out):
-            acc += D[:, k, :] * x[:, k, None]
+            acc += D[rows, k, :] * x[:, k, None]
         return acc
+
+    def _sel(self, idx: np.ndarray) -> np.ndarray | slice:
+        """``idx`` (sorted row indices) as a slice when it is every row: views instead of copies."""
+        return slice(None) if idx.size == self.m else idx
 
     def step(self, u: np.ndarray | None = None, mask: np.ndarray | None = None) -> np.ndarray:
         """Advance every network by one dt. ``u`` (M, n_out): the references; ``mask`` (M,) bool:
@@ -200,22 +225,24 @@ class SpikeCodingNetworkBatch:
             R = np.zeros(0, dtype=np.intp)
         learned0 = self.learned.copy()
         L = np.flatnonzero(learned0)
+        Ls = self._sel(L)
         s0 = self.s.copy()
         # 1. learned slow drive and the leak
         psi = np.empty((mm, p)) if L.size else None
         if L.size:
-            psi[L] = np.tanh(s0[L, None] * self.xb[L] + self.theta[L])
-            ops[L] += 3 * p
+            psi[Ls] = np.tanh(s0[Ls, None] * self.xb[Ls] + self.theta[Ls])
+            ops[Ls] += 3 * p
         self.c *= self.a
         self.Q *= self.a
         ops += 1 + o
         if L.size:
-            self.Q[L] += self.dt * (self.W[L] * psi[L][:, None, :]).sum(axis=-1)
-            ops[L] += o * p + 2 * o
+            self.Q[Ls] += self.dt * (self.W[Ls] * psi[Ls][:, None, :]).sum(axis=-1)
+            ops[Ls] += o * p + 2 * o
         self.s *= self.a
         ops += 1
         # 2-3. reference rows: error feedback and learning
         if R.size:
+            R = self._sel(R)
             e = u[R] - self.s[R, None] * self.uhb[R]
             VR = self.c[R, None] * self.V0[R]
             VR += self._dtx(R, self.Q[R])
@@ -227,15 +254,16 @@ class SpikeCodingNetworkBatch:
             VR += self.g * (target - VR)
             ops[R] += 2 * n + 2 * o + 1
             self.V0[R] = VR
-            ee = np.zeros(R.size)
+            ee = np.zeros(e.shape[0])
             for k in range(o):
                 ee = ee + e[:, k] * e[:, k]
             upd = ee > self.err_thr2
-            U = R[upd]
+            U = np.flatnonzero(ref)[upd]
             if U.size:
+                U = self._sel(U)
                 if psi is None:
                     psi = np.empty((mm, p))
-                need = U[~learned0[U]]
+                need = U[~learned0[U]] if isinstance(U, np.ndarray) else np.flatnonzero(~learned0)
                 if need.size:
                     psi[need] = np.tanh(s0[need, None] * self.xb[need] + self.theta[need])
                     ops[need] += 3 * p
@@ -255,30 +283,35 @@ class SpikeCodingNetworkBatch:
             mat = cand & ((self.rho <= 0.0) | (qq >= self.rho * self.rho))
             X = np.flatnonzero(mat)
             if X.size:
+                X = self._sel(X)
                 VX = self.c[X, None] * self.V0[X]
                 VX += self._dtx(X, self.Q[X])
                 self.V0[X] = VX
                 ops[X] += n * o + 2 * n
-        live = np.flatnonzero(ref | mat)
+        live = self._sel(np.flatnonzero(ref | mat))
+        n_live = mm if isinstance(live, slice) else live.size
         # 4. greedy spiking, one neuron per network at a time
         rows_log: list[np.ndarray] = []
         neurons_log: list[np.ndarray] = []
-        if live.size:
+        if n_live:
             T = self.T
             if self.max_spikes > 0:
-                act = live
-                diff = self.V0[act] - T[act]
+                diff = self.V0[live] - T[live]
                 i = diff.argmax(axis=1)
-                ops[act] += 2 * n
-                go = diff[np.arange(act.size), i] > 0.0
-                act, i = act[go], i[go]
+                ops[live] += 2 * n
+                go = diff[np.arange(n_live), i] > 0.0
+                act = np.arange(mm)[live][go]
+                i = i[go]
                 count = 0
                 while act.size:
                     inv = 1.0 / self.s[act]
                     self.rb[act, i] += inv
                     self.xb[act] += inv[:, None] * self.Mden[act, i]
                     self.uhb[act] += inv[:, None] * self.D[act, :, i]
-                    self.V0[act] -= self._dtx(act, self.D[act, :, i])  # D^T D_i
+                    if self.G is not None:
+                        self.V0[act] -= self.G[act, i]  # D^T D_i
+                    else:
+                        self.V0[act] -= self._dtx(act, self.D[act, :, i])  # the same sums, formed on the fly
                     self.V0[act, i] -= self.mu_c
                     ops[act] += 2 + p + o + n
                     rows_log.append(act)

@@ -33,12 +33,14 @@ def _compare(nets: list[SpikeCodingNetwork], batch: SpikeCodingNetworkBatch) -> 
             assert np.array_equal(a[key], b[key]), (m, key)
 
 
-@pytest.mark.parametrize("params,cap", [(TABLE5, None), (TABLE3, None), (WILD, None), (TABLE5, 2)])
-def test_batch_equals_separate_networks_bit_for_bit(params: SNN, cap: int | None) -> None:
+@pytest.mark.parametrize("params,cap,store", [(TABLE5, None, True), (TABLE3, None, True), (WILD, None, True),
+                                              (TABLE5, 2, True), (TABLE5, None, False), (WILD, None, False)])
+def test_batch_equals_separate_networks_bit_for_bit(params: SNN, cap: int | None, store: bool) -> None:
     m_count, steps = 7, 500
     seeds = [[11, 3, m] for m in range(m_count)]
     nets = [SpikeCodingNetwork(params, DT, seed=s, max_spikes_per_step=cap) for s in seeds]
-    batch = SpikeCodingNetworkBatch(params, DT, seeds, max_spikes_per_step=cap)
+    batch = SpikeCodingNetworkBatch(params, DT, seeds, max_spikes_per_step=cap, store_fast_weights=store)
+    assert (batch.G is not None) == store
     rng = np.random.default_rng(0)
     spikes_between = 0
     for k in range(steps):
