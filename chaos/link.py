@@ -33,6 +33,8 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from chaos.commands import ChaosAck, ChaosCommand, ChaosStats, ack_key, cmd_key, decode_command, stats_key
 from chaos.faults import PASS, ChaosError, Corrupt, Draw, Fate, corrupt_bytes
 from chaos.plan import ChaosPlan, FaultSpec, Reader, Window, fault_from_table, link_of_key
@@ -44,7 +46,7 @@ log = logging.getLogger("neurotwin.chaos")
 
 MODES = ("lockstep", "realtime")
 
-__all__ = ["MODES", "ChaosTransport", "wrap"]
+__all__ = ["MODES", "ChaosTransport", "replay_stats", "wrap"]
 
 
 class ChaosTransport:
@@ -391,3 +393,38 @@ def wrap(inner: Transport, plan_path: str | Path | None, role: str, fleet: str =
     still listening for runtime commands). For the service processes (``--chaos-plan FILE``)."""
     plan = ChaosPlan.load(plan_path) if plan_path else ChaosPlan()
     return ChaosTransport(inner, plan, role, fleet, mode, dt=dt, epoch=epoch)
+
+
+def replay_stats(plan: ChaosPlan, ref_sent: np.ndarray, batches: list[tuple[int, int]],
+                 fleet: str = "default") -> dict:
+    """Per-link counters of a lockstep run, recomputed by replaying its control-link stream (a
+    reference where ``ref_sent[k, i]``, seqs counted per UAV; one telemetry per batch, seq = batch
+    index, step = the batch's last step) through a `ChaosTransport` on a `LocalBus`. Exact for a
+    plan-only run without process faults (decisions are pure functions of seed, link, seq and step);
+    an estimate otherwise. Returns `chaos.commands.merge_stats` output with ``source = "replay"``."""
+    from chaos.commands import merge_stats
+    from common.transport import LocalBus
+
+    bus = LocalBus()
+    clock = bus.transport()
+    ct = ChaosTransport(bus.transport(), plan, "replay", fleet, "lockstep", fate_notes=False, commands=False)
+    n_uavs = ref_sent.shape[1]
+    seqs = [0] * n_uavs
+    zero3 = np.zeros(3)
+    for j, (k0, n) in enumerate(batches):
+        clock.put(protocol.tick_key(fleet), protocol.Tick(seq=j, step0=k0, n=n).encode())
+        for k in range(k0, min(k0 + n, len(ref_sent))):
+            for i in np.flatnonzero(ref_sent[k]):
+                ref = protocol.Reference(uav=int(i) + 1, step=k, seq=seqs[i], u=zero3)
+                seqs[i] += 1
+                ct.put(protocol.ref_key(fleet, int(i) + 1), ref.encode())
+        for i in range(n_uavs):
+            tel = protocol.StateBatch(uav=i + 1, seq=j, step0=k0 + n - 1, n=1, p=np.zeros((2, 3)), v=np.zeros((2, 3)),
+                                      u_hat=np.zeros((1, 3)), spikes=np.zeros(1, dtype=np.int64))
+            ct.put(protocol.state_key(fleet, i + 1), tel.encode())
+    end = batches[-1][0] + batches[-1][1] if batches else 0
+    clock.put(protocol.tick_key(fleet), protocol.Tick(seq=len(batches), step0=end, n=0, stop=True).encode())
+    out = merge_stats([ct.stats()])
+    ct.close()
+    out["source"] = "replay"
+    return out

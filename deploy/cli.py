@@ -494,6 +494,11 @@ def sweep_cmd(
     console.print("written: " + ", ".join(str(p) for p in paths))
 
 
+from deploy.chaos_cli import chaos_app  # noqa: E402 - the chaos sub-app (issue 4)
+
+app.add_typer(chaos_app, name="chaos")
+
+
 def main() -> None:  # pragma: no cover - console-script entry
     app()
 
