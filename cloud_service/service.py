@@ -42,7 +42,7 @@ CACHE_TICKS = 16  # ticks whose output is kept for re-sending
 
 
 class CloudService:
-    """The cloud on the wire. Construct, then `run_lockstep` (blocks)."""
+    """The cloud on the wire. Construct, then `run_lockstep` or `run_realtime` (both block)."""
 
     def __init__(self, transport: Transport, scenario: Scenario, fleet: str = "default", sender: str = "cloud",
                  fleet_key: bytes | None = None):
@@ -60,6 +60,7 @@ class CloudService:
         self._record: list[tuple] = []  # batches not yet sent to the recorder
         self._state_fates: dict[tuple[int, int], harness.FateNote] = {}
         self._last_tick = -1
+        self._start: harness.RealtimeStart | None = None
         self._out: list[tuple[str, bytes]] = []
         self._cache: OrderedDict[int, list[tuple[str, bytes]]] = OrderedDict()  # tick -> what we put
         self._scenario_bytes = dumps(scenario).encode("utf-8")
@@ -67,6 +68,7 @@ class CloudService:
             transport.subscribe(protocol.states_wildcard(fleet), self._on_state),
             transport.subscribe(protocol.tick_key(fleet), self._on_tick),
             transport.subscribe(harness.fate_key(fleet), self._on_fate),
+            transport.subscribe(harness.start_key(fleet), self._on_start),
             transport.watch_liveliness(protocol.uav_alive_wildcard(fleet), self._on_edge),
             transport.declare_queryable(protocol.scenario_key(fleet), lambda key: self._scenario_bytes),
         ]
@@ -203,6 +205,56 @@ class CloudService:
             twin_v=np.concatenate([p[6][:-1] for p in parts] + [parts[-1][6][-1:]]),
             sent=np.concatenate([p[7] for p in parts]))
         self.t.put(harness.cloud_record_key(self.fleet), rec.encode())
+
+    def _on_start(self, key: str, payload: bytes) -> None:
+        start = self.stats.decode(harness.decode_start, payload)
+        if start is not None:
+            with self._cond:
+                self._start = start
+                self._cond.notify_all()
+
+    def run_realtime(self, stop: threading.Event) -> None:
+        """Pace on the wall clock from the launcher's start signal: step ``k`` at
+        ``epoch + k dt / speed``. Twins are re-anchored to the newest telemetry that has arrived
+        (twin sync); membership follows liveliness."""
+        start = None
+        with self._cond:
+            while self._start is None and not stop.is_set():
+                self._cond.wait(0.2)
+            start = self._start
+        if start is None:
+            return
+        sc, core = self.scenario, self.core
+        period = sc.dt / start.speed
+        used = dict.fromkeys(sc.uav_ids, -1)  # newest telemetry seq used per UAV
+        steps = min(start.steps, sc.steps)
+        for k in range(steps):
+            delay = start.epoch + k * period - time.time()
+            if delay > 0 and stop.wait(delay):
+                break
+            with self._cond:
+                newest = {u: max(b) for u, b in self._states.items() if b and max(b) > used.get(u, -1)}
+                batches = {u: self._states[u][s] for u, s in newest.items()}
+                alive = set(self._alive)
+            for uav, batch in batches.items():
+                used[uav] = batch.seq
+                if sc.twin.sync or not core.active[uav - 1]:
+                    core.twin.reanchor(uav - 1, batch.p[-1], batch.v[-1])
+            if core.set_active(np.array([u in alive for u in sc.uav_ids]), k):
+                log.warning("step %d: fleet is now %s, CVT re-planned", k, sorted(alive))
+            self._out = []
+            p_before, v_before = core.twin.p.copy(), core.twin.v.copy()
+            cs = core.step(k)
+            for i in np.flatnonzero(cs.send):
+                ref = Reference(uav=int(i) + 1, step=k, seq=core.take_ref_seq(int(i)), u=cs.u[i], sender=self.sender)
+                if self.fleet_key is not None:
+                    ref = auth.sign(ref, self.fleet_key)
+                self._put(protocol.ref_key(self.fleet, int(i) + 1), ref.encode())
+            self._record.append((k, k, 1, cs.u[None], cs.targets[None], np.stack([p_before, core.twin.p]),
+                                 np.stack([v_before, core.twin.v]), cs.send[None]))
+            if len(self._record) >= RECORD_CHUNK_STEPS:
+                self.flush_record()
+        self.flush_record()
 
     def run_lockstep(self, stop: threading.Event) -> None:
         """Follow the clock until a stop tick or ``stop``."""

@@ -267,3 +267,42 @@ def decode_fate(payload: bytes) -> FateNote:
     m = _unpack(payload, "fate", ("key", "uav", "kind", "seq", "step", "fate", "release_step"))
     return FateNote(key=m["key"], uav=m["uav"], kind=m["kind"], seq=m["seq"], step=m["step"], fate=m["fate"],
                     release_step=m["release_step"])
+
+
+# --------------------------------------------------------------------------- realtime start
+
+
+def start_key(fleet: str) -> str:
+    """Harness key of the realtime start signal."""
+    from common.protocol import sim_key
+
+    return sim_key(fleet, "start")
+
+
+@dataclass(frozen=True, eq=False)
+class RealtimeStart(_Message):
+    """Realtime runs: step ``k`` of the run happens at wall time ``epoch + k * dt / speed`` on every
+    host (clocks assumed synchronised, e.g. by NTP); ``steps`` steps in all."""
+
+    epoch: float
+    speed: float
+    steps: int
+
+    def __post_init__(self) -> None:
+        for name in ("epoch", "speed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+                raise ProtocolError("must be a finite number", name)
+            _set(self, name, float(value))
+        if self.speed <= 0 or self.speed > 1000:
+            raise ProtocolError(f"must be in (0, 1000] (got {self.speed})", "speed")
+        _set(self, "steps", _int("steps", self.steps, 1))
+
+    def encode(self) -> bytes:
+        return _pack({"v": SCHEMA_VERSION, "k": "rt_start", "epoch": self.epoch, "speed": self.speed,
+                      "steps": self.steps})
+
+
+def decode_start(payload: bytes) -> RealtimeStart:
+    m = _unpack(payload, "rt_start", ("epoch", "speed", "steps"))
+    return RealtimeStart(epoch=m["epoch"], speed=m["speed"], steps=m["steps"])

@@ -198,10 +198,16 @@ def fleet_up(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No live progress or table.")] = False,
     log_level: Annotated[str, typer.Option(help="Log level of the service processes.")] = "WARNING",
     no_report: NoReport = False,
+    realtime: Annotated[bool, typer.Option("--realtime", help="Pace every service on the wall clock "
+                                           "(default: lockstep, reproducible from the seed).")] = False,
+    speed: Annotated[float, typer.Option("--speed", min=0.01, max=1000,
+                                         help="With --realtime: simulated seconds per wall second.")] = 1.0,
 ) -> None:
-    """Start a router (unless --connect), the cloud and one edge process per UAV; run in lockstep.
+    """Start a router (unless --connect), the cloud and one edge process per UAV, and fly the scenario.
 
-    Writes report.json (mode "fleet"), the flight record and every process's log into the run folder.
+    Lockstep by default: a clock steps every service over Zenoh, so the run is reproducible and gives
+    the same numbers as `neurotwin sim`. Writes report.json (mode "fleet"), the flight record and every
+    process's log into the run folder, then prints the summary.
     """
     sc = load_scenario(scenario, scenario_file, seed, steps)
     from deploy.fleet import FleetError, run_fleet
@@ -214,22 +220,22 @@ def fleet_up(
     run_dir = new_run_dir(out, sc, "fleet")
     t0 = time.perf_counter()
     try:
+        options = {"connect": connect, "fleet": fleet, "log_level": log_level, "realtime": realtime, "speed": speed}
         if quiet:
-            result = run_fleet(sc, run_dir, connect=connect, fleet=fleet, log_level=log_level)
+            result = run_fleet(sc, run_dir, **options)
         else:
             with _progress("fleet") as progress:
                 task = progress.add_task(sc.name, total=sc.steps, info="starting services")
+                last = [0.0]
 
                 def update(done: int, rec) -> None:
-                    spikes = rec.record.spikes[:done].sum(axis=0)
-                    util = 100 * spikes.sum() / (sc.snn.neurons * sc.n_uavs * max(done, 1))
-                    msgs = int(rec.counters.ref_msgs.sum() + rec.counters.state_msgs.sum())
-                    dev = float(np.nanmax(np.linalg.norm(rec.record.edge_p[:done + 1] - rec.record.twin_p[:done + 1],
-                                                         axis=2)))
-                    progress.update(task, completed=done,
-                                    info=f"spikes {int(spikes.sum())}  util {util:.2f} %  msgs {msgs}  dev {dev:.3f} m")
+                    now = time.monotonic()
+                    if now - last[0] < 0.2 and done < sc.steps:
+                        return
+                    last[0] = now
+                    progress.update(task, completed=done, info=live_line(sc, rec, done))
 
-                result = run_fleet(sc, run_dir, connect=connect, fleet=fleet, on_batch=update, log_level=log_level)
+                result = run_fleet(sc, run_dir, on_batch=update, **options)
     except FleetError as exc:
         fail(f"{exc}\n(logs in {run_dir / 'logs'})", code=1)
     except KeyboardInterrupt:
@@ -307,6 +313,19 @@ def _uav_ids(spec: str) -> list[int]:
     if not ids or min(ids) < 1:
         raise ValueError(f"--uavs {spec!r}: no UAV ids (ids start at 1)")
     return sorted(set(ids))
+
+
+def live_line(sc: Scenario, rec, done: int) -> str:
+    """The live progress line of a fleet: spikes, utilization, messages and deviation so far (from
+    the flight-log chunks and control-link counters the recorder has received)."""
+    with rec.cond:
+        spikes = int(rec.record.spikes[:done].sum())
+        msgs = int(rec.counters.ref_msgs.sum() + rec.counters.state_msgs.sum())
+        dev = np.linalg.norm(rec.record.edge_p[:done + 1] - rec.record.twin_p[:done + 1], axis=2)
+    finite = dev[np.isfinite(dev)]
+    util = 100 * spikes / (sc.snn.neurons * sc.n_uavs * max(done, 1))
+    dev_text = f"{finite.max():.3f} m" if finite.size else "-"
+    return f"spikes {spikes}  util {util:.2f} %  msgs {msgs}  dev {dev_text}"
 
 
 def protocol_fleet_ok(fleet: str) -> None:

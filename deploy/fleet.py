@@ -293,6 +293,8 @@ def run_fleet(
     process_faults: Sequence[PlannedFault] = (),
     chaos_plan: Path | None = None,
     lease_ms: int = LEASE_MS,
+    realtime: bool = False,
+    speed: float = 1.0,
 ) -> SimResult:
     """Launch and run the whole fleet; returns the same result type as `deploy.sim.run_sim`.
 
@@ -325,6 +327,8 @@ def run_fleet(
                        "--log-level", log_level, "--fleet-key-file", str(key_file), "--lease-ms", str(lease_ms)]
         if chaos_plan is not None:
             common_args += ["--chaos-plan", str(chaos_plan)]
+        if realtime:
+            common_args += ["--realtime"]
         argv["cloud"] = python_argv("deploy.process", "cloud", *common_args)
         procs.start("cloud", argv["cloud"])
         for uav in ids:
@@ -340,56 +344,61 @@ def run_fleet(
         t_start = time.perf_counter() - t0
 
         t1 = time.perf_counter()
-        batches = batch_plan(scenario.schedule, scenario.steps)
         faults = sorted(process_faults, key=lambda f: f.step)
-        ticks: list[bytes] = []
-        members_of: list[list[int]] = []
-        for j, (k0, n) in enumerate(batches):
-            # ticks run ahead of the fleet by a window: the services' explicit waits (the cloud on
-            # the telemetry a tick names, an edge on the cloud's manifest) keep the run
-            # deterministic, and the clock is off the critical path
-            while len(ticks) < len(batches) and len(ticks) < j + TICK_WINDOW:
-                seq = len(ticks)
-                s0, sn = batches[seq]
-                members, cloud_up = _members(rec, fleet, ids)
-                before = set(members_of[seq - 1]) if seq > 0 else set()
-                need = {u: seq - 1 for u in members if u in before}
-                ticks.append(protocol.Tick(seq=seq, step0=s0, n=sn, need_states=need, active=tuple(members),
-                                           cloud_up=cloud_up).encode())
-                members_of.append(members)
-                transport.put(protocol.tick_key(fleet), ticks[seq])
+        if realtime:
+            applied = _run_realtime(transport, recorder, procs, argv, scenario, fleet, faults, speed, on_batch)
+            batches: list[tuple[int, int]] = []
+        else:
+            batches = batch_plan(scenario.schedule, scenario.steps)
+            ticks: list[bytes] = []
+            members_of: list[list[int]] = []
+            for j, (k0, n) in enumerate(batches):
+                # ticks run ahead of the fleet by a window: the services' explicit waits (the cloud on
+                # the telemetry a tick names, an edge on the cloud's manifest) keep the run
+                # deterministic, and the clock is off the critical path
+                while len(ticks) < len(batches) and len(ticks) < j + TICK_WINDOW:
+                    seq = len(ticks)
+                    s0, sn = batches[seq]
+                    members, cloud_up = _members(rec, fleet, ids)
+                    before = set(members_of[seq - 1]) if seq > 0 else set()
+                    need = {u: seq - 1 for u in members if u in before}
+                    ticks.append(protocol.Tick(seq=seq, step0=s0, n=sn, need_states=need, active=tuple(members),
+                                               cloud_up=cloud_up).encode())
+                    members_of.append(members)
+                    transport.put(protocol.tick_key(fleet), ticks[seq])
 
-            def done(j: int = j) -> bool:
-                with rec.cond:
-                    alive = set(rec.alive)
-                return all(j in rec.state_seen[u] or (u, j) in rec.state_fates
-                           or protocol.uav_alive_key(fleet, u) not in alive for u in members_of[j])
+                def done(j: int = j) -> bool:
+                    with rec.cond:
+                        alive = set(rec.alive)
+                    return all(j in rec.state_seen[u] or (u, j) in rec.state_fates
+                               or protocol.uav_alive_key(fleet, u) not in alive for u in members_of[j])
 
-            waited = 0.0
-            while True:  # a lost tick (router restart) is re-sent; services answer a repeat
-                try:
-                    recorder.wait(done, RESEND_S, procs, f"tick {j}")
-                    break
-                except FleetError as exc:
-                    if "timed out" not in str(exc) or waited >= STEP_TIMEOUT_S:
-                        raise FleetError(f"{exc} (steps {k0}..{k0 + n - 1}, waited {waited:g} s)") from None
-                    waited += RESEND_S
-                    for payload in ticks[j:]:
-                        transport.put(protocol.tick_key(fleet), payload)
-            recorder.steps_done = k0 + n
-            while faults and faults[0].step <= k0 + n:
-                fault = faults.pop(0)
-                applied.append(apply_process_fault(procs, argv, fault, k0 + n))
-                if fault.action in ("restart", "resume"):
-                    # in lockstep a restart takes no simulated time: wait until it is back
-                    back = _tokens_of(fault.target, fleet, ids, rec)
-                    recorder.wait(lambda back=back: back <= rec.alive, START_TIMEOUT_S, procs,
-                                  f"{fault.target} to come back after {fault.action}")
-            if on_batch is not None:
-                on_batch(k0 + n, recorder)
+                waited = 0.0
+                while True:  # a lost tick (router restart) is re-sent; services answer a repeat
+                    try:
+                        recorder.wait(done, RESEND_S, procs, f"tick {j}")
+                        break
+                    except FleetError as exc:
+                        if "timed out" not in str(exc) or waited >= STEP_TIMEOUT_S:
+                            raise FleetError(f"{exc} (steps {k0}..{k0 + n - 1}, waited {waited:g} s)") from None
+                        waited += RESEND_S
+                        for payload in ticks[j:]:
+                            transport.put(protocol.tick_key(fleet), payload)
+                recorder.steps_done = k0 + n
+                while faults and faults[0].step <= k0 + n:
+                    fault = faults.pop(0)
+                    applied.append(apply_process_fault(procs, argv, fault, k0 + n))
+                    if fault.action in ("restart", "resume"):
+                        # in lockstep a restart takes no simulated time: wait until it is back
+                        back = _tokens_of(fault.target, fleet, ids, rec)
+                        recorder.wait(lambda back=back: back <= rec.alive, START_TIMEOUT_S, procs,
+                                      f"{fault.target} to come back after {fault.action}")
+                if on_batch is not None:
+                    on_batch(k0 + n, recorder)
         procs.stopping = True
-        stop_tick = protocol.Tick(seq=len(batches), step0=scenario.steps, n=0, stop=True).encode()
-        transport.put(protocol.tick_key(fleet), stop_tick)
+        if not realtime:
+            stop_tick = protocol.Tick(seq=len(batches), step0=scenario.steps, n=0, stop=True).encode()
+            transport.put(protocol.tick_key(fleet), stop_tick)
         steps = scenario.steps
         final_members, _ = _members(rec, fleet, ids)
         recorder.wait(lambda: all(u in rec.summaries for u in final_members), STEP_TIMEOUT_S, procs,
@@ -422,6 +431,30 @@ def run_fleet(
         timings={"startup_s": t_start, "stepping_s": t_step, "rejected": recorder.stats.rejected_total,
                  "edge_rejected": sum(s.rejected for s in sums), "process_faults": applied},
     )
+
+
+def _run_realtime(transport: ZenohTransport, rec: FleetRecorder, procs: ProcessGroup, argv: dict[str, list[str]],
+                  scenario: Scenario, fleet: str, faults: list[PlannedFault], speed: float,
+                  on_batch: Callable[[int, FleetRecorder], None] | None) -> list[dict]:
+    """Realtime: send the start signal, then watch the wall clock (progress, process faults) until
+    every step's time has passed."""
+    epoch = time.time() + 0.5
+    transport.put(harness.start_key(fleet),
+                  harness.RealtimeStart(epoch=epoch, speed=speed, steps=scenario.steps).encode())
+    period = scenario.dt / speed
+    applied: list[dict] = []
+    while True:
+        now_step = int((time.time() - epoch) / period)
+        done = max(0, min(now_step, scenario.steps))
+        rec.steps_done = done
+        while faults and faults[0].step <= done:
+            applied.append(apply_process_fault(procs, argv, faults.pop(0), done))
+        procs.check()
+        if on_batch is not None and done > 0:
+            on_batch(done, rec)
+        if now_step >= scenario.steps:
+            return applied
+        time.sleep(min(0.1, max(0.005, epoch + (now_step + 1) * period - time.time())))
 
 
 def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], fault: PlannedFault, step: int) -> dict:

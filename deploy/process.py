@@ -84,28 +84,31 @@ def _scenario(name: str | None, path: str | None) -> Scenario | None:
     return None
 
 
-def with_chaos(transport: Transport, chaos_plan: str | None, role: str, fleet: str, dt: float) -> Transport:
+def with_chaos(transport: Transport, chaos_plan: str | None, role: str, fleet: str, dt: float,
+               realtime: bool = False) -> Transport:
     """The chaos-wrapped transport when a plan is given (lockstep: decisions by seed, link and seq)."""
     if not chaos_plan:
         return transport
     from chaos.link import ChaosTransport
     from chaos.plan import ChaosPlan
 
-    return ChaosTransport(transport, ChaosPlan.load(chaos_plan), role, fleet, mode="lockstep", dt=dt)
+    mode = "realtime" if realtime else "lockstep"
+    return ChaosTransport(transport, ChaosPlan.load(chaos_plan), role, fleet, mode=mode, dt=dt)
 
 
 def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", stop: threading.Event | None = None,
                 lease_ms: int | None = None, fleet_key: bytes | None = None, zenoh_config: str | None = None,
-                chaos_plan: str | None = None) -> int:
+                chaos_plan: str | None = None, realtime: bool = False) -> int:
     from cloud_service.service import CloudService
 
     stop = stop or _stop_on_signals()
-    transport = with_chaos(open_transport(connect, lease_ms, zenoh_config), chaos_plan, "cloud", fleet, scenario.dt)
+    transport = with_chaos(open_transport(connect, lease_ms, zenoh_config), chaos_plan, "cloud", fleet, scenario.dt,
+                           realtime)
     try:
         service = CloudService(transport, scenario, fleet, fleet_key=fleet_key)
         log.info("cloud up: fleet %s, scenario %s, %d UAVs", fleet, scenario.name, scenario.n_uavs)
         try:
-            service.run_lockstep(stop)
+            (service.run_realtime if realtime else service.run_lockstep)(stop)
             stop.wait(LINGER_S)
         finally:
             service.close()
@@ -116,7 +119,8 @@ def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", 
 
 def serve_edge(uav: int, connect: list[str], fleet: str = "default", scenario: Scenario | None = None,
                stop: threading.Event | None = None, lease_ms: int | None = None, fleet_key: bytes | None = None,
-               zenoh_config: str | None = None, checkpoint: str | None = None, chaos_plan: str | None = None) -> int:
+               zenoh_config: str | None = None, checkpoint: str | None = None, chaos_plan: str | None = None,
+               realtime: bool = False) -> int:
     from edge_agent.service import EdgeService
 
     stop = stop or _stop_on_signals()
@@ -124,12 +128,12 @@ def serve_edge(uav: int, connect: list[str], fleet: str = "default", scenario: S
     transport = plain
     try:
         scenario = scenario or fetch_scenario(plain, fleet)
-        transport = with_chaos(plain, chaos_plan, f"edge{uav}", fleet, scenario.dt)
+        transport = with_chaos(plain, chaos_plan, f"edge{uav}", fleet, scenario.dt, realtime)
         service = EdgeService(transport, scenario, uav, fleet, fleet_key=fleet_key,
                               checkpoint=Path(checkpoint) if checkpoint else None)
         log.info("edge %d up: fleet %s, scenario %s", uav, fleet, scenario.name)
         try:
-            service.run_lockstep(stop)
+            (service.run_realtime if realtime else service.run_lockstep)(stop)
             stop.wait(LINGER_S)
         finally:
             service.close()
@@ -153,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--uav", type=int, default=None)
     parser.add_argument("--lease-ms", type=int, default=None)
     parser.add_argument("--log-level", default="WARNING")
+    parser.add_argument("--realtime", action="store_true", help="pace on the wall clock (default: lockstep)")
     parser.add_argument("--checkpoint", default=None, help="edge: checkpoint file (resumed from if it exists)")
     parser.add_argument("--chaos-plan", default=None, help="chaos plan TOML: wrap the transport in the chaos layer")
     args = parser.parse_args(argv)
@@ -168,13 +173,14 @@ def main(argv: list[str] | None = None) -> int:
             if scenario is None:
                 raise ScenarioError("the cloud needs --scenario or --scenario-file")
             return serve_cloud(scenario, args.connect, args.fleet, lease_ms=args.lease_ms, fleet_key=key,
-                               zenoh_config=args.zenoh_config, chaos_plan=args.chaos_plan)
+                               zenoh_config=args.zenoh_config, chaos_plan=args.chaos_plan, realtime=args.realtime)
         if args.uav is None:
             raise ScenarioError("an edge needs --uav ID")
         if scenario is not None and not 1 <= args.uav <= scenario.n_uavs:
             raise ScenarioError(f"--uav {args.uav}: scenario {scenario.name} has UAVs 1..{scenario.n_uavs}")
         return serve_edge(args.uav, args.connect, args.fleet, scenario, lease_ms=args.lease_ms, fleet_key=key,
-                          zenoh_config=args.zenoh_config, checkpoint=args.checkpoint, chaos_plan=args.chaos_plan)
+                          zenoh_config=args.zenoh_config, checkpoint=args.checkpoint, chaos_plan=args.chaos_plan,
+                          realtime=args.realtime)
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

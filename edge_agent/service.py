@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from common import auth, harness, protocol
+from common.clock import batch_plan
 from common.protocol import DecodeStats, Reference, StateBatch
 from common.records import MODE_CODES
 from common.scenario import Scenario
@@ -48,7 +49,7 @@ CACHE_TICKS = 16  # telemetry kept for re-sending
 
 
 class EdgeService:
-    """One UAV on the wire. Construct, then `run_lockstep` (blocks)."""
+    """One UAV on the wire. Construct, then `run_lockstep` or `run_realtime` (both block)."""
 
     def __init__(self, transport: Transport, scenario: Scenario, uav_id: int, fleet: str = "default",
                  core: EdgeCore | None = None, checkpoint: Path | None = None, fleet_key: bytes | None = None):
@@ -77,6 +78,7 @@ class EdgeService:
         self._last_tick = -1
         self._tele: OrderedDict[int, bytes] = OrderedDict()  # tick seq -> telemetry payload
         self._step = 0
+        self._start: harness.RealtimeStart | None = None
         steps = scenario.steps
         self._log_p = np.zeros((steps + 1, 3))
         self._log_v = np.zeros((steps + 1, 3))
@@ -99,6 +101,7 @@ class EdgeService:
             transport.subscribe(protocol.tick_key(fleet), self._on_tick),
             transport.subscribe(harness.manifest_key(fleet), self._on_manifest),
             transport.subscribe(harness.fate_key(fleet), self._on_fate),
+            transport.subscribe(harness.start_key(fleet), self._on_start),
             transport.watch_liveliness(protocol.cloud_alive_key(fleet), self._on_cloud),
         ]
         self._token = transport.declare_token(protocol.uav_alive_key(fleet, uav_id))
@@ -153,6 +156,13 @@ class EdgeService:
                 self._fate_steps[note.step] = note
                 self._cond.notify_all()
 
+    def _on_start(self, key: str, payload: bytes) -> None:
+        start = self.stats.decode(harness.decode_start, payload)
+        if start is not None:
+            with self._cond:
+                self._start = start
+                self._cond.notify_all()
+
     def _on_cloud(self, key: str, alive: bool) -> None:
         with self._cond:
             self._cloud_gone = not alive
@@ -195,6 +205,31 @@ class EdgeService:
                 self._wait(lambda: all(self._ref_settled(s) for s in wanted), WAIT_S)
             elif not manifest_ok:
                 log.info("uav %d: no manifest for tick %d (cloud silent), flying on the SNN", self.uav, tick.seq)
+        return self.run_steps(tick.seq, step0, n, self._lockstep_refs)
+
+    def _lockstep_refs(self, k: int) -> list[Reference]:
+        """Lockstep: the reference for step ``k`` and any delayed ones released at ``k``."""
+        due = self._delayed_due(k)
+        if due:  # a delayed reference is released at this step: wait for it to arrive
+            self._wait(lambda: all(s in self._late or s in self._refused for s in due), WAIT_S)
+        with self._cond:
+            found = [r for r in (self._refs.pop(k, None), *(self._late.pop(s, None) for s in due)) if r]
+            for old in [s for s in self._refs if s < k]:
+                del self._refs[old]
+        return found
+
+    def _realtime_refs(self, k: int) -> list[Reference]:
+        """Realtime: every reference that has arrived for a step <= ``k`` (the newest wins)."""
+        with self._cond:
+            found = [self._refs.pop(s) for s in [s for s in self._refs if s <= k]]
+            found += list(self._late.values())
+            self._late.clear()
+        return found
+
+    def run_steps(self, seq: int, step0: int, n: int, refs_for: Callable[[int], list[Reference]],
+                  pace: Callable[[int], None] | None = None) -> StateBatch:
+        """Step ``n`` steps from ``step0`` taking references from ``refs_for(k)`` (after
+        ``pace(k)``, realtime); publish telemetry with ``seq``, log, checkpoint."""
         core = self.core
         p = np.empty((n + 1, 3))
         v = np.empty((n + 1, 3))
@@ -204,14 +239,11 @@ class EdgeService:
         modes = []
         for j in range(n):
             k = step0 + j
-            due = self._delayed_due(k)
-            if due:  # a delayed reference is released at this step: wait for it to arrive
-                self._wait(lambda due=due: all(s in self._late or s in self._refused for s in due), WAIT_S)
+            if pace is not None:
+                pace(k)
             with self._cond:
                 self._step = k
-                candidates = [r for r in (self._refs.pop(k, None), *(self._late.pop(s, None) for s in due)) if r]
-                for old in [s for s in self._refs if s < k]:
-                    del self._refs[old]
+            candidates = refs_for(k)
             ref = max(candidates, key=lambda r: r.seq) if candidates else None
             u = None
             if ref is not None and ref.seq > self._last_ref_seq:
@@ -232,12 +264,12 @@ class EdgeService:
                 if note.fate != "delayed" or note.release_step < end:
                     self._fates.pop(note.seq, None)
         mode = max(modes, key=lambda m: MODE_CODES[m]) if modes else core.mode
-        batch = StateBatch(uav=self.uav, seq=tick.seq, step0=step0, n=n, p=p, v=v, u_hat=u_hat,
+        batch = StateBatch(uav=self.uav, seq=seq, step0=step0, n=n, p=p, v=v, u_hat=u_hat,
                            spikes=spikes, weight_updates=core.snn.weight_updates, mode=mode,
                            ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
         payload = harness.telemetry_of(batch).encode()
         with self._cond:
-            self._tele[tick.seq] = payload
+            self._tele[seq] = payload
             while len(self._tele) > CACHE_TICKS:
                 self._tele.popitem(last=False)
         self.t.put(protocol.state_key(self.fleet, self.uav), payload)
@@ -251,6 +283,36 @@ class EdgeService:
             if (end // CHECKPOINT_EVERY) > (step0 // CHECKPOINT_EVERY):
                 save_checkpoint(self.checkpoint, core, end, self._last_ref_seq)
         return batch
+
+    def run_realtime(self, stop: threading.Event) -> None:
+        """Pace on the wall clock from the launcher's start signal: step ``k`` at
+        ``epoch + (k + 1/2) dt / speed`` (half a step after the cloud's step ``k``, so its
+        reference can arrive), with the newest reference that has arrived; telemetry per batch."""
+        start = self._wait_start(stop)
+        if start is None:
+            return
+        period = self.scenario.dt / start.speed
+
+        def pace(k: int) -> None:
+            delay = start.epoch + (k + 0.5) * period - time.time()
+            if delay > 0:
+                stop.wait(delay)
+
+        steps = min(start.steps, self.scenario.steps)
+        for seq, (k0, n) in enumerate(batch_plan(self.scenario.schedule, steps)):
+            if stop.is_set():
+                return
+            self.run_steps(seq, k0, n, self._realtime_refs, pace)
+        self.flush_log(steps)
+        self.t.put(harness.edge_summary_key(self.fleet, self.uav), self.summary().encode())
+
+    def _wait_start(self, stop: threading.Event) -> harness.RealtimeStart | None:
+        while not stop.is_set():
+            with self._cond:
+                if self._start is not None:
+                    return self._start
+                self._cond.wait(0.2)
+        return None
 
     def flush_log(self, end: int) -> None:
         """Send the flight log of steps ``[log_from, end)`` as one chunk (harness traffic)."""
