@@ -12,6 +12,12 @@
    (empty ``W_i``: nothing changes);
 4. repeat ``params.iterations`` times (the stopping criterion is the iteration count).
 
+Cost: one k-d tree build on the n generators (O(n log n)) and one exact nearest-generator query of
+the S_num samples (O(S_num log n), threaded for large S_num) per iteration. With the update
+weights of the paper (a1 = b1 = 0.01, a2 = b2 = 0.99) the update is x <- 0.01 x + 0.99 u_i, so the
+generators carry the sampling noise of the cell means: S_num / n samples per cell set the final
+accuracy (~0.29 cell / sqrt(S_num / n) per axis), hence the swarm scenarios' 100 per cell.
+
 A plane region (``lo_z == hi_z``, a "hypersurface" in Table 1) is handled in 2D: samples and
 generators live in the (x, y) rectangle and z is fixed at the plane's height, which is exactly
 "project x_i onto Q". A box region is sampled in 3D.
@@ -29,6 +35,9 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from common.scenario import Lloyd, Region
+
+#: Sample sets at least this large are assigned to generators with every core (``workers=-1``).
+PARALLEL_SAMPLES = 20_000
 
 
 def _region_arrays(region: Region) -> tuple[np.ndarray, np.ndarray, int]:
@@ -74,9 +83,12 @@ def lloyd_cvt(
         x = np.clip(init[:, :dims], lo, hi)  # "project onto Q"
     j = np.ones(n, dtype=np.float64)
     a1, b1, a2, b2 = params.alpha1, params.beta1, params.alpha2, params.beta2
+    # the nearest-generator query is exact, so threads do not change the result; they pay off
+    # only for large sample sets (1000 cells need ~100 samples each: 100,000 per iteration)
+    workers = -1 if params.samples >= PARALLEL_SAMPLES else 1
     for _ in range(params.iterations):
         y = lo + (hi - lo) * rng.random((params.samples, dims))
-        _, nearest = cKDTree(x).query(y)
+        _, nearest = cKDTree(x).query(y, workers=workers)
         counts = np.bincount(nearest, minlength=n).astype(np.float64)
         sums = np.stack([np.bincount(nearest, weights=y[:, d], minlength=n) for d in range(dims)], axis=1)
         hit = counts > 0

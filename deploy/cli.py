@@ -513,6 +513,17 @@ def sweep_cmd(
     console.print("written: " + ", ".join(str(p) for p in paths))
 
 
+@app.command()
+def bench(
+    quick: Annotated[bool, typer.Option("--quick", help="Skip the slow rows (1000 UAVs, N=1000, the fleets).")] = False,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Also save every number to this JSON file.")] = None,
+) -> None:
+    """Measure SNN, cloud, sim and fleet costs and print them against their goals (issue 7)."""
+    from deploy.bench import main as bench_main
+
+    raise typer.Exit(bench_main(quick=quick, json_path=json_out, console=console))
+
+
 from deploy.chaos_cli import chaos_app  # noqa: E402 - the chaos sub-app (issue 4)
 
 app.add_typer(chaos_app, name="chaos")

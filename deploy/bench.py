@@ -1,0 +1,357 @@
+"""`neurotwin bench`: measured costs of every layer, in one table (issue 7).
+
+Rows (each with its goal or the anchor it is compared with):
+
+- SNN us/step, one `SpikeCodingNetwork` stepped from Python, quiet (no reference, no spike) and
+  active (a reference arrived) steps at N = 100, 150, 1000 on the paper's schedule; the literal
+  reference network at N = 150; a `SpikeCodingNetworkBatch` of M networks, per network;
+- cloud us/step (`CloudCore.step`: control law eq. 7-10, schedule, twin) for 6, 15, 100 and 1000
+  UAVs, and the plan (Lloyd CVT + assignment) time; the authors' MATLAB case study 2 redone
+  (8 UAVs, 4 obstacles, 1426 steps of 0.1 s, Lloyd 1000 samples x 100 iterations);
+- in-process sim wall time (`deploy.sim.run_sim`) and simulated seconds per wall second;
+- fleet wall time (`deploy.fleet.run_fleet`: start-up, stepping, report writing), Zenoh overhead per
+  lockstep step (fleet stepping minus sim stepping, per step), RSS of the edge processes;
+- memory of one `EdgeCore` (tracemalloc).
+
+``--quick`` skips the slow rows (1000 UAVs, N = 1000, the fleets); ``--json FILE`` saves every
+number. Timings are medians where a row repeats; the machine's load shows up in them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import math
+import os
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+from common.scenario import Obstacle, Scenario, load_builtin
+
+DT = 0.01
+
+
+# --------------------------------------------------------------------------- SNN
+
+
+def _paper_signal(k: int, phase: np.ndarray | float = 0.0) -> np.ndarray:
+    t = k * DT
+    return np.stack([np.sin(0.5 * t + phase), np.cos(0.3 * t + phase), 0.5 * np.sin(0.7 * t + phase)], axis=-1)
+
+
+def _sent(k: int) -> bool:
+    return k < 50 or k % 5 == 0
+
+
+def snn_single(n: int, steps: int = 2000, literal: bool = False) -> dict[str, float]:
+    """Median us of quiet and active steps of one network at N = n (flock6's Table 5 parameters)."""
+    from edge_agent.snn import LiteralSpikeCodingNetwork, SpikeCodingNetwork
+
+    params = dataclasses.replace(load_builtin("flock6").snn, neurons=n)
+    cls = LiteralSpikeCodingNetwork if literal else SpikeCodingNetwork
+    net = cls(params, DT, 3, seed=1)
+    quiet, active = [], []
+    for k in range(steps):
+        u = _paper_signal(k) if _sent(k) else None
+        before = net.spikes_total
+        t0 = time.perf_counter()
+        net.step(u)
+        el = time.perf_counter() - t0
+        if k < 100:
+            continue
+        if u is not None:
+            active.append(el)
+        elif net.spikes_total == before:
+            quiet.append(el)
+    return {"quiet_us": 1e6 * float(np.median(quiet)), "active_us": 1e6 * float(np.median(active)),
+            "mean_us": 1e6 * float(np.mean(quiet + active))}
+
+
+def snn_batch(n: int, m: int, steps: int = 1000) -> dict[str, float]:
+    """Per-network us of quiet and active steps of a batch of m networks at N = n."""
+    from edge_agent.snn_batch import SpikeCodingNetworkBatch
+
+    params = dataclasses.replace(load_builtin("flock6").snn, neurons=n)
+    batch = SpikeCodingNetworkBatch(params, DT, [[1, i] for i in range(m)])
+    phase = 0.1 * np.arange(m)
+    quiet, active = [], []
+    for k in range(steps):
+        u = _paper_signal(k, phase) if _sent(k) else None
+        t0 = time.perf_counter()
+        batch.step(u)
+        el = (time.perf_counter() - t0) / m
+        if k >= 100:
+            (active if u is not None else quiet).append(el)
+    # the paper's schedule after the learning phase: 4 quiet steps, then 1 active
+    q, a = float(np.median(quiet)), float(np.median(active))
+    return {"quiet_us": 1e6 * q, "active_us": 1e6 * a, "schedule_mean_us": 1e6 * (4 * q + a) / 5}
+
+
+# --------------------------------------------------------------------------- cloud
+
+
+def cloud_steps(scenario: Scenario, steps: int) -> dict[str, float]:
+    """Plan time (Lloyd + assignment) and median us of `CloudCore.step` over ``steps`` steps (twin open loop)."""
+    from cloud_service.core import CloudCore
+    from cloud_service.formation import FormationPlan
+
+    t0 = time.perf_counter()
+    plan = FormationPlan.build(scenario)
+    plan_s = time.perf_counter() - t0
+    cloud = CloudCore(scenario, plan=plan)
+    times = []
+    for k in range(steps):
+        t0 = time.perf_counter()
+        cloud.step(k)
+        times.append(time.perf_counter() - t0)
+    return {"plan_s": plan_s, "step_us": 1e6 * float(np.median(times)), "step_mean_us": 1e6 * float(np.mean(times)),
+            "steps": steps}
+
+
+def matlab_case_study_2() -> Scenario:
+    """The authors' MATLAB cloud run, redone: 8 UAVs, 4 obstacles, 1426 steps of 0.1 s, Lloyd
+    1000 samples x 100 iterations (flock6's gains and region; obstacles on the flock's path)."""
+    sc = load_builtin("flock6")
+    starts = [[-2.0 - 1.5 * (i % 2), 0.5 + 1.0 * (i // 2), 4.0] for i in range(8)]
+    obstacles = (Obstacle((6.0, 0.86, 5.0), 0.3), Obstacle((7.5, 3.15, 5.0), 0.3),
+                 Obstacle((9.0, 2.0, 5.0), 0.3), Obstacle((11.0, 1.2, 5.0), 0.3))
+    return dataclasses.replace(
+        sc, name="matlab-cs2", n_uavs=8, dt=0.1, duration_s=142.6, obstacles=obstacles,
+        start=dataclasses.replace(sc.start, positions=tuple(tuple(p) for p in starts)),
+        lloyd=dataclasses.replace(sc.lloyd, samples=1000, iterations=100), source_text="")
+
+
+def matlab_row() -> dict[str, float]:
+    sc = matlab_case_study_2()
+    r = cloud_steps(sc, sc.steps)
+    total = r["plan_s"] + r["steps"] * r["step_mean_us"] * 1e-6
+    return {**r, "total_s": total}
+
+
+# --------------------------------------------------------------------------- sim and fleet
+
+
+def sim_run(scenario: Scenario) -> dict[str, float]:
+    from deploy.sim import run_sim
+
+    t0 = time.perf_counter()
+    result = run_sim(scenario)
+    wall = time.perf_counter() - t0
+    step = result.timings["stepping_s"]
+    return {"wall_s": wall, "setup_s": result.timings["setup_s"], "stepping_s": step, "steps": scenario.steps,
+            "sim_per_wall": scenario.steps * scenario.dt / step}
+
+
+def _edge_rss_kb() -> list[int]:
+    """VmRSS (kB) of the edge-agent processes among this process's descendants."""
+    me = os.getpid()
+    parents: dict[int, int] = {}
+    cmd: dict[int, str] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                parents[int(entry)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmd[int(entry)] = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, IndexError, ValueError):
+            continue
+
+    def descends(pid: int) -> bool:
+        for _ in range(10):
+            pid = parents.get(pid, 0)
+            if pid == me:
+                return True
+            if pid <= 1:
+                return False
+        return False
+
+    out = []
+    for pid, line in cmd.items():
+        if "deploy.process" in line and " edge " in f" {line} " and descends(pid):
+            try:
+                with open(f"/proc/{pid}/status") as f:
+                    for row in f:
+                        if row.startswith("VmRSS:"):
+                            out.append(int(row.split()[1]))
+            except OSError:
+                pass
+    return out
+
+
+def fleet_run(scenario: Scenario) -> dict[str, float]:
+    """`run_fleet` plus the report writing of `neurotwin fleet up`, timed in parts."""
+    from deploy.cli import finish_run
+    from deploy.fleet import run_fleet
+
+    rss: list[int] = []
+
+    def sample(done: int, _rec) -> None:
+        if not rss and done >= min(100, scenario.steps):
+            rss.extend(_edge_rss_kb())
+
+    with tempfile.TemporaryDirectory(prefix="neurotwin-bench-") as tmp:
+        run_dir = Path(tmp) / "run"
+        t0 = time.perf_counter()
+        result = run_fleet(scenario, run_dir, on_batch=sample)
+        t_fleet = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        with contextlib.redirect_stdout(io.StringIO()):
+            finish_run(scenario, result, "fleet", t_fleet, None, True, run_dir=run_dir)
+        t_report = time.perf_counter() - t1
+    step = float(result.timings["stepping_s"])
+    return {"wall_s": t_fleet + t_report, "startup_s": float(result.timings["startup_s"]), "stepping_s": step,
+            "report_s": t_report, "steps": scenario.steps, "sim_per_wall": scenario.steps * scenario.dt / step,
+            "edge_rss_mb": (float(np.median(rss)) / 1024.0) if rss else math.nan}
+
+
+def edge_core_memory(name: str = "flock6") -> float:
+    """kB allocated (tracemalloc) by one EdgeCore and a few of its steps."""
+    from edge_agent.agent import EdgeCore
+
+    sc = load_builtin(name)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    core = EdgeCore(sc, 1, sc.start_positions()[0])
+    for k in range(60):
+        core.step(_paper_signal(k) if _sent(k) else None)
+    after = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    del core
+    return (after - before) / 1024.0
+
+
+# --------------------------------------------------------------------------- the table
+
+
+@dataclasses.dataclass
+class Row:
+    group: str
+    what: str
+    value: float
+    unit: str
+    goal: str = ""
+    ok: bool | None = None
+
+
+def run(quick: bool = False, progress=None) -> tuple[list[Row], dict]:
+    """Measure everything; returns the table rows and the raw numbers."""
+    rows: list[Row] = []
+    raw: dict = {}
+
+    def say(msg: str) -> None:
+        if progress is not None:
+            progress(msg)
+
+    # SNN
+    say("SNN: single networks")
+    for n in (100, 150) if quick else (100, 150, 1000):
+        r = raw[f"snn_single_N{n}"] = snn_single(n)
+        goal = "<= 5 (single or batched); anchors: literal ~20, incremental ~13" if n == 150 else ""
+        rows.append(Row("SNN", f"N={n}, one network, quiet step", r["quiet_us"], "us", goal,
+                        r["quiet_us"] <= 5 if n == 150 else None))
+        rows.append(Row("SNN", f"N={n}, one network, active step", r["active_us"], "us",
+                        "anchors: literal ~52 with learning" if n == 150 else ""))
+    lit = raw["snn_literal_N150"] = snn_single(150, steps=1000, literal=True)
+    rows.append(Row("SNN", "N=150, literal reference, mean step", lit["mean_us"], "us", "anchor: literal numpy ~20-52"))
+    say("SNN: batches")
+    for n, m in ((150, 25), (150, 100)) if quick else ((150, 25), (150, 100), (100, 100), (1000, 100), (150, 1000)):
+        r = raw[f"snn_batch_N{n}_M{m}"] = snn_batch(n, m, steps=600 if m >= 1000 else 1000)
+        rows.append(Row("SNN", f"N={n}, batch of {m}, per network, quiet", r["quiet_us"], "us"))
+        rows.append(Row("SNN", f"N={n}, batch of {m}, per network, active", r["active_us"], "us"))
+        rows.append(Row("SNN", f"N={n}, batch of {m}, per network, schedule mean", r["schedule_mean_us"], "us",
+                        "<= 5 at N=150 (compiled anchor ~2.2)" if n == 150 else "",
+                        r["schedule_mean_us"] <= 5 if n == 150 else None))
+
+    # cloud
+    say("cloud: control steps")
+    sizes = [("flock6", 600), ("deploy15", 600), ("swarm100", 300)] + ([] if quick else [("swarm1000", 100)])
+    for name, steps in sizes:
+        sc = load_builtin(name)
+        r = raw[f"cloud_{name}"] = cloud_steps(sc, steps)
+        goal = "<= 10000" if sc.n_uavs >= 1000 else ("MATLAB anchor 2650 (n=8)" if sc.n_uavs <= 15 else "")
+        rows.append(Row("cloud", f"n={sc.n_uavs} ({name}), CloudCore.step", r["step_us"], "us", goal,
+                        r["step_us"] <= 10_000 if sc.n_uavs >= 1000 else None))
+        rows.append(Row("cloud", f"n={sc.n_uavs} ({name}), plan (Lloyd {sc.lloyd.samples} x {sc.lloyd.iterations})",
+                        r["plan_s"], "s", "seconds" if sc.n_uavs >= 1000 else ""))
+    say("cloud: the MATLAB case study 2 redone")
+    mr = raw["matlab_cs2"] = matlab_row()
+    rows.append(Row("cloud", "MATLAB cs2 redone: total (Lloyd + 1426 steps)", mr["total_s"], "s",
+                    "<= 0.6 (Octave 12 s / 20)", mr["total_s"] <= 0.6))
+    rows.append(Row("cloud", "MATLAB cs2 redone: Lloyd 1000 x 100", mr["plan_s"], "s", "<= 0.415 (Octave 8.3 s / 20)",
+                    mr["plan_s"] <= 0.415))
+    rows.append(Row("cloud", "MATLAB cs2 redone: per control step", mr["step_mean_us"], "us",
+                    "<= 132 (Octave 2650 us / 20)", mr["step_mean_us"] <= 132))
+
+    # sim
+    say("in-process sims")
+    for name in ("flock6", "deploy15"):
+        r = raw[f"sim_{name}"] = sim_run(load_builtin(name))
+        rows.append(Row("sim", f"{name} in-process wall", r["wall_s"], "s", "< 2" if name == "flock6" else "",
+                        r["wall_s"] < 2 if name == "flock6" else None))
+        rows.append(Row("sim", f"{name} simulated s per wall s", r["sim_per_wall"], "x"))
+    rows.append(Row("edge", "one EdgeCore (flock6, N=150), tracemalloc", edge_core_memory(), "kB"))
+
+    # fleet
+    if not quick:
+        for name in ("flock6", "deploy15"):
+            say(f"fleet {name} over Zenoh")
+            sc = load_builtin(name)
+            r = raw[f"fleet_{name}"] = fleet_run(sc)
+            s = raw[f"sim_{name}"]
+            overhead = 1e6 * (r["stepping_s"] - s["stepping_s"]) / sc.steps
+            raw[f"fleet_{name}"]["zenoh_overhead_us_per_step"] = overhead
+            rows.append(Row("fleet", f"{name} wall (start-up + stepping + report)", r["wall_s"], "s"))
+            rows.append(Row("fleet", f"{name} start-up", r["startup_s"], "s"))
+            rows.append(Row("fleet", f"{name} stepping", r["stepping_s"], "s"))
+            rows.append(Row("fleet", f"{name} report writing", r["report_s"], "s"))
+            rows.append(Row("fleet", f"{name} Zenoh overhead per lockstep step", overhead, "us",
+                            "anchor: round trip ~97 us, put ~2-3 us"))
+            rows.append(Row("fleet", f"{name} simulated s per wall s", r["sim_per_wall"], "x"))
+            rows.append(Row("fleet", f"{name} edge process RSS (median)", r["edge_rss_mb"], "MB"))
+    return rows, raw
+
+
+def render(rows: list[Row], title: str = "neurotwin bench"):
+    from rich.table import Table
+
+    table = Table(title=title)
+    for col, justify in (("layer", "left"), ("what", "left"), ("measured", "right"), ("unit", "left"),
+                         ("goal / anchor", "left"), ("ok", "center")):
+        table.add_column(col, justify=justify)  # type: ignore[arg-type]
+    last = None
+    for r in rows:
+        if last is not None and r.group != last:
+            table.add_section()
+        last = r.group
+        v = r.value
+        text = "n/a" if not math.isfinite(v) else (f"{v:.3g}" if abs(v) < 100 else f"{v:,.0f}")
+        ok = "" if r.ok is None else ("yes" if r.ok else "NO")
+        table.add_row(r.group, r.what, text, r.unit, r.goal, ok)
+    return table
+
+
+def main(quick: bool = False, json_path: Path | None = None, console=None) -> int:
+    from rich.console import Console
+
+    console = console or Console()
+    if not console.is_terminal and console.width < 140:
+        console = Console(width=140)  # a piped or captured table keeps its rows on one line
+    t0 = time.perf_counter()
+    rows, raw = run(quick=quick, progress=lambda m: console.print(f"[dim]measuring {m} ...[/]"))
+    console.print(render(rows, f"neurotwin bench{' --quick' if quick else ''} ({os.cpu_count()} cores, "
+                               f"load {os.getloadavg()[0]:.1f})"))
+    console.print(f"[dim]{time.perf_counter() - t0:.0f} s in all[/]")
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps({"rows": [dataclasses.asdict(r) for r in rows], "raw": raw,
+                                         "quick": quick, "load": os.getloadavg()}, indent=2, default=float))
+        console.print(f"saved {json_path}")
+    return 0
