@@ -202,6 +202,8 @@ def fleet_up(
                                            "(default: lockstep, reproducible from the seed).")] = False,
     speed: Annotated[float, typer.Option("--speed", min=0.01, max=1000,
                                          help="With --realtime: simulated seconds per wall second.")] = 1.0,
+    agents_per_process: Annotated[int, typer.Option("--agents-per-process", min=1,
+                                                    help="Edge agents hosted by one OS process.")] = 1,
 ) -> None:
     """Start a router (unless --connect), the cloud and one edge process per UAV, and fly the scenario.
 
@@ -220,7 +222,8 @@ def fleet_up(
     run_dir = new_run_dir(out, sc, "fleet")
     t0 = time.perf_counter()
     try:
-        options = {"connect": connect, "fleet": fleet, "log_level": log_level, "realtime": realtime, "speed": speed}
+        options = {"connect": connect, "fleet": fleet, "log_level": log_level, "realtime": realtime, "speed": speed,
+                   "agents_per_process": agents_per_process}
         if quiet:
             result = run_fleet(sc, run_dir, **options)
         else:
@@ -405,27 +408,36 @@ def _fleet_key(path: Path | None) -> bytes | None:
 
 @app.command()
 def edge(
-    uav: Annotated[int, typer.Option("--uav", "-u", min=1, help="UAV id (1-based).")],
+    uav: Annotated[str, typer.Option("--uav", "-u", help="UAV id (1-based), or several for one host process: "
+                                     "1-50 or 1-5,7.")],
     connect: Annotated[str, typer.Option("--connect", "-c", help="Router endpoint.")] = "tcp/127.0.0.1:7447",
     scenario: ScenarioName = None,
     scenario_file: ScenarioFile = None,
     fleet: Fleet = "default",
     fleet_key_file: FleetKeyFile = None,
     zenoh_config: ZenohConfig = None,
+    checkpoint_dir: Annotated[Path | None, typer.Option(help="Folder for SNN checkpoints (resumed from).")] = None,
+    realtime: Annotated[bool, typer.Option("--realtime", help="Pace on the wall clock (fleet started with "
+                                           "--realtime).")] = False,
 ) -> None:
-    """Run one edge agent: its SNN and plant; gets the scenario from the cloud unless given one."""
+    """Run one edge agent (or several in one process): SNN and plant; gets the scenario from the cloud
+    unless given one."""
     import logging
 
-    from deploy.process import serve_edge
+    from deploy.process import parse_uavs, serve_edge
 
+    try:
+        uavs = parse_uavs(uav)
+    except ValueError as exc:
+        fail(str(exc))
     sc = load_scenario(scenario, scenario_file, None) if (scenario or scenario_file) else None
-    if sc is not None and uav > sc.n_uavs:
+    if sc is not None and max(uavs) > sc.n_uavs:
         fail(f"--uav {uav}: scenario {sc.name} has UAVs 1..{sc.n_uavs}")
     logging.basicConfig(level="INFO")
     key = _fleet_key(fleet_key_file)
     try:
-        code = serve_edge(uav, _endpoints(connect, zenoh_config), fleet, sc, fleet_key=key,
-                          zenoh_config=_path(zenoh_config))
+        code = serve_edge(uavs, _endpoints(connect, zenoh_config), fleet, sc, fleet_key=key,
+                          zenoh_config=_path(zenoh_config), checkpoint_dir=_path(checkpoint_dir), realtime=realtime)
     except ScenarioError as exc:
         fail(str(exc))
     raise typer.Exit(code)

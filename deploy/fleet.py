@@ -261,8 +261,13 @@ class PlannedFault:
     target: str
 
 
-def _proc_name(target: str) -> str:
-    return target.replace("edge:", "edge")
+def edge_groups(ids: list[int], per_process: int) -> list[list[int]]:
+    """UAV ids split into consecutive groups of ``per_process`` (one edge host process each)."""
+    return [ids[i:i + per_process] for i in range(0, len(ids), per_process)]
+
+
+def edge_process_name(group: list[int]) -> str:
+    return f"edge{group[0]}" if len(group) == 1 else f"edges{group[0]}-{group[-1]}"
 
 
 def _members(rec: FleetRecorder, fleet: str, ids: list[int]) -> tuple[list[int], bool]:
@@ -295,6 +300,7 @@ def run_fleet(
     lease_ms: int = LEASE_MS,
     realtime: bool = False,
     speed: float = 1.0,
+    agents_per_process: int = 1,
 ) -> SimResult:
     """Launch and run the whole fleet; returns the same result type as `deploy.sim.run_sim`.
 
@@ -311,7 +317,10 @@ def run_fleet(
     transport: ZenohTransport | None = None
     recorder: FleetRecorder | None = None
     argv: dict[str, list[str]] = {}
+    hosts: dict[str, str] = {"cloud": "cloud", "router": "router"}  # fault target -> process name
     ids = scenario.uav_ids
+    if agents_per_process < 1:
+        raise FleetError(f"--agents-per-process must be >= 1 (got {agents_per_process})")
     applied: list[dict] = []
     try:
         if connect is None:
@@ -331,10 +340,14 @@ def run_fleet(
             common_args += ["--realtime"]
         argv["cloud"] = python_argv("deploy.process", "cloud", *common_args)
         procs.start("cloud", argv["cloud"])
-        for uav in ids:
-            argv[f"edge{uav}"] = python_argv("deploy.process", "edge", "--uav", str(uav), *common_args,
-                                             "--checkpoint", str(run_dir / "checkpoints" / f"edge{uav}.npz"))
-            procs.start(f"edge{uav}", argv[f"edge{uav}"])
+        for group in edge_groups(ids, agents_per_process):
+            name = edge_process_name(group)
+            spec = str(group[0]) if len(group) == 1 else f"{group[0]}-{group[-1]}"
+            argv[name] = python_argv("deploy.process", "edge", "--uav", spec, *common_args,
+                                     "--checkpoint-dir", str(run_dir / "checkpoints"))
+            procs.start(name, argv[name])
+            for uav in group:
+                hosts[f"edge:{uav}"] = name
         transport = ZenohTransport.connect([endpoint], lease_ms=lease_ms)
         recorder = FleetRecorder(transport, scenario, fleet)
         procs.recorder = recorder
@@ -346,7 +359,7 @@ def run_fleet(
         t1 = time.perf_counter()
         faults = sorted(process_faults, key=lambda f: f.step)
         if realtime:
-            applied = _run_realtime(transport, recorder, procs, argv, scenario, fleet, faults, speed, on_batch)
+            applied = _run_realtime(transport, recorder, procs, argv, hosts, scenario, fleet, faults, speed, on_batch)
             batches: list[tuple[int, int]] = []
         else:
             batches = batch_plan(scenario.schedule, scenario.steps)
@@ -387,7 +400,7 @@ def run_fleet(
                 recorder.steps_done = k0 + n
                 while faults and faults[0].step <= k0 + n:
                     fault = faults.pop(0)
-                    applied.append(apply_process_fault(procs, argv, fault, k0 + n))
+                    applied.append(apply_process_fault(procs, argv, hosts, fault, k0 + n))
                     if fault.action in ("restart", "resume"):
                         # in lockstep a restart takes no simulated time: wait until it is back
                         back = _tokens_of(fault.target, fleet, ids, rec)
@@ -434,7 +447,7 @@ def run_fleet(
 
 
 def _run_realtime(transport: ZenohTransport, rec: FleetRecorder, procs: ProcessGroup, argv: dict[str, list[str]],
-                  scenario: Scenario, fleet: str, faults: list[PlannedFault], speed: float,
+                  hosts: dict[str, str], scenario: Scenario, fleet: str, faults: list[PlannedFault], speed: float,
                   on_batch: Callable[[int, FleetRecorder], None] | None) -> list[dict]:
     """Realtime: send the start signal, then watch the wall clock (progress, process faults) until
     every step's time has passed."""
@@ -448,7 +461,7 @@ def _run_realtime(transport: ZenohTransport, rec: FleetRecorder, procs: ProcessG
         done = max(0, min(now_step, scenario.steps))
         rec.steps_done = done
         while faults and faults[0].step <= done:
-            applied.append(apply_process_fault(procs, argv, faults.pop(0), done))
+            applied.append(apply_process_fault(procs, argv, hosts, faults.pop(0), done))
         procs.check()
         if on_batch is not None and done > 0:
             on_batch(done, rec)
@@ -457,11 +470,12 @@ def _run_realtime(transport: ZenohTransport, rec: FleetRecorder, procs: ProcessG
         time.sleep(min(0.1, max(0.005, epoch + (now_step + 1) * period - time.time())))
 
 
-def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], fault: PlannedFault, step: int) -> dict:
-    """Apply one process fault now; returns what was done (for the chaos report)."""
-    name = _proc_name(fault.target)
-    if name not in argv:
-        raise FleetError(f"process fault on unknown target {fault.target!r} (known: {', '.join(sorted(argv))})")
+def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], hosts: dict[str, str], fault: PlannedFault,
+                        step: int) -> dict:
+    """Apply one process fault now (to the process hosting the target); returns what was done."""
+    name = hosts.get(fault.target)
+    if name is None or name not in argv:
+        raise FleetError(f"process fault on unknown target {fault.target!r} (known: {', '.join(sorted(hosts))})")
     proc = procs.get(name)
     alive = proc is not None and proc.popen.poll() is None
     if fault.target == "router" and fault.action in ("kill", "restart") and procs.recorder is not None:

@@ -117,28 +117,57 @@ def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", 
     return 0
 
 
-def serve_edge(uav: int, connect: list[str], fleet: str = "default", scenario: Scenario | None = None,
+def parse_uavs(spec: str) -> list[int]:
+    """``"3"``, ``"1-50"`` or ``"1-5,7,9-10"`` -> sorted UAV ids; ValueError with a clear message."""
+    ids: set[int] = set()
+    for part in spec.split(","):
+        part = part.strip()
+        lo, _, hi = part.partition("-")
+        try:
+            first, last = int(lo), int(hi or lo)
+        except ValueError:
+            raise ValueError(f"--uav {spec!r}: expected ids like 3, 1-50 or 1-5,7") from None
+        if first < 1 or last < first:
+            raise ValueError(f"--uav {spec!r}: {part!r} is not a range of ids >= 1")
+        ids.update(range(first, last + 1))
+    return sorted(ids)
+
+
+def serve_edge(uav: int | list[int], connect: list[str], fleet: str = "default", scenario: Scenario | None = None,
                stop: threading.Event | None = None, lease_ms: int | None = None, fleet_key: bytes | None = None,
-               zenoh_config: str | None = None, checkpoint: str | None = None, chaos_plan: str | None = None,
+               zenoh_config: str | None = None, checkpoint_dir: str | None = None, chaos_plan: str | None = None,
                realtime: bool = False) -> int:
+    """Run one edge agent, or several in one host process (one session, one thread per agent)."""
     from edge_agent.service import EdgeService
 
+    uavs = [uav] if isinstance(uav, int) else list(uav)
     stop = stop or _stop_on_signals()
     plain = open_transport(connect, lease_ms, zenoh_config)
-    transport = plain
+    services: list[EdgeService] = []
     try:
         scenario = scenario or fetch_scenario(plain, fleet)
-        transport = with_chaos(plain, chaos_plan, f"edge{uav}", fleet, scenario.dt, realtime)
-        service = EdgeService(transport, scenario, uav, fleet, fleet_key=fleet_key,
-                              checkpoint=Path(checkpoint) if checkpoint else None)
-        log.info("edge %d up: fleet %s, scenario %s", uav, fleet, scenario.name)
-        try:
-            (service.run_realtime if realtime else service.run_lockstep)(stop)
-            stop.wait(LINGER_S)
-        finally:
-            service.close()
+        bad = [u for u in uavs if not 1 <= u <= scenario.n_uavs]
+        if bad:
+            raise ScenarioError(f"--uav {bad[0]}: scenario {scenario.name} has UAVs 1..{scenario.n_uavs}")
+        for u in uavs:
+            transport = with_chaos(plain, chaos_plan, f"edge{u}", fleet, scenario.dt, realtime)
+            ckpt = Path(checkpoint_dir) / f"edge{u}.npz" if checkpoint_dir else None
+            services.append(EdgeService(transport, scenario, u, fleet, fleet_key=fleet_key, checkpoint=ckpt))
+        log.info("edge %s up: fleet %s, scenario %s", ",".join(map(str, uavs)), fleet, scenario.name)
+        threads = [threading.Thread(target=(s.run_realtime if realtime else s.run_lockstep), args=(stop,),
+                                    name=f"edge{s.uav}", daemon=True) for s in services]
+        for th in threads:
+            th.start()
+        while any(th.is_alive() for th in threads) and not stop.is_set():
+            for th in threads:
+                th.join(timeout=0.2)
+        stop.wait(LINGER_S)
     finally:
-        transport.close()
+        for service in services:
+            service.close()
+            if service.t is not plain:
+                service.t.close()
+        plain.close()
     return 0
 
 
@@ -154,11 +183,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fleet", default="default")
     parser.add_argument("--scenario", default=None)
     parser.add_argument("--scenario-file", default=None)
-    parser.add_argument("--uav", type=int, default=None)
+    parser.add_argument("--uav", default=None, help="edge: UAV id, or ids for one host process (1-50, 1-5,7)")
     parser.add_argument("--lease-ms", type=int, default=None)
     parser.add_argument("--log-level", default="WARNING")
     parser.add_argument("--realtime", action="store_true", help="pace on the wall clock (default: lockstep)")
-    parser.add_argument("--checkpoint", default=None, help="edge: checkpoint file (resumed from if it exists)")
+    parser.add_argument("--checkpoint-dir", default=None,
+                        help="edge: folder of checkpoints edge<id>.npz (resumed from if they exist)")
     parser.add_argument("--chaos-plan", default=None, help="chaos plan TOML: wrap the transport in the chaos layer")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
@@ -175,12 +205,13 @@ def main(argv: list[str] | None = None) -> int:
             return serve_cloud(scenario, args.connect, args.fleet, lease_ms=args.lease_ms, fleet_key=key,
                                zenoh_config=args.zenoh_config, chaos_plan=args.chaos_plan, realtime=args.realtime)
         if args.uav is None:
-            raise ScenarioError("an edge needs --uav ID")
-        if scenario is not None and not 1 <= args.uav <= scenario.n_uavs:
+            raise ScenarioError("an edge needs --uav ID (or a range, 1-50)")
+        uavs = parse_uavs(args.uav)
+        if scenario is not None and not all(1 <= u <= scenario.n_uavs for u in uavs):
             raise ScenarioError(f"--uav {args.uav}: scenario {scenario.name} has UAVs 1..{scenario.n_uavs}")
-        return serve_edge(args.uav, args.connect, args.fleet, scenario, lease_ms=args.lease_ms, fleet_key=key,
-                          zenoh_config=args.zenoh_config, checkpoint=args.checkpoint, chaos_plan=args.chaos_plan,
-                          realtime=args.realtime)
+        return serve_edge(uavs, args.connect, args.fleet, scenario, lease_ms=args.lease_ms, fleet_key=key,
+                          zenoh_config=args.zenoh_config, checkpoint_dir=args.checkpoint_dir,
+                          chaos_plan=args.chaos_plan, realtime=args.realtime)
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -117,3 +117,12 @@ def test_realtime_fleet_flies_close_to_the_lockstep_reference(short_flock, tmp_p
     assert np.sqrt(np.mean(err ** 2)) < 0.5
     assert np.max(np.abs(f.edge_p - s.edge_p)) < 0.5
     assert not _processes_mentioning(str(tmp_path))
+
+
+def test_agents_sharing_a_host_process_give_the_same_run(short_flock, fleet_and_sim, tmp_path):
+    _, _, sim = fleet_and_sim
+    hosted = run_fleet(short_flock, tmp_path, agents_per_process=3)
+    assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["cloud.log", "edges1-3.log", "edges4-6.log",
+                                                                     "router.log"]
+    assert np.array_equal(hosted.record.spikes, sim.record.spikes)
+    np.testing.assert_allclose(hosted.record.edge_p, sim.record.edge_p, rtol=0, atol=1e-12)
