@@ -285,7 +285,13 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
         error = str(exc)
         result = None
     wall = time.perf_counter() - t0
-    if result is None:
+    report = None
+    if result is not None:
+        try:
+            report = finish_run(sc, result, "chaos", wall, None, quiet, run_dir=run_dir)
+        except ValueError as exc:  # e.g. no flight data at all: the report has NaN where numbers belong
+            error = f"no usable flight record ({exc}); see {run_dir / 'logs'}"
+    if report is None:
         report = {"schema": 1, "scenario": sc.name, "mode": "chaos", "seed": sc.seed, "dt": sc.dt, "steps": sc.steps,
                   "n_uavs": sc.n_uavs, "wall_s": wall,
                   "chaos": {"experiment": exp.name, "verdict": "error", "ok": False, "error": error,
@@ -293,7 +299,7 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
         write_json_atomic(run_dir / "report.json", report)
         console.print(f"[red]{exp.name}: the fleet failed:[/] {error}")
         return report
-    report = finish_run(sc, result, "chaos", wall, None, quiet, run_dir=run_dir)
+    assert result is not None
     raw = result.timings.get("chaos_stats")
     if raw:
         from chaos.commands import ChaosStats, merge_stats
