@@ -133,6 +133,13 @@ class ChaosTransport:
             self.inner.put(key, payload)
             return
         name, uav, kind = link
+        if not self._faults and not self._pending:  # fast path: nothing to decide or release
+            with self._lock:
+                c = self._links.setdefault(name, Counter())
+                c["sent"] += 1
+                c["delivered"] += 1
+                self.inner.put(key, payload)
+            return
         seq, step = _seq_step(payload, uav, kind)
         with self._lock:
             c = self._links.setdefault(name, Counter())
@@ -341,7 +348,8 @@ class ChaosTransport:
             else:
                 at = self.now()
                 applied_from = int(at) if self.mode == "lockstep" else -1
-            late = self.mode == "lockstep" and cmd.from_step >= 0 and self._max_step_sent >= cmd.from_step
+            late = (self.mode == "lockstep" and cmd.from_step >= 0
+                    and max(self._max_step_sent, self._horizon) >= cmd.from_step)
             if cmd.op == "inject":
                 assert cmd.fault is not None
                 spec = fault_from_table(Reader(cmd.fault, "fault"), cmd.id)
