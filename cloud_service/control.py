@@ -77,6 +77,11 @@ DENSE_MAX_N = 64
 _TREE_SLACK = 1e-9
 
 
+# ufunc reductions called directly: the ndarray methods (.sum, .min, .any) add a Python wrapper
+# (~1 us a call); the results are the same (the methods call these reductions)
+_SUM, _MIN, _ANY = np.add.reduce, np.minimum.reduce, np.logical_or.reduce
+
+
 def _as_array(x: np.ndarray) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
 
@@ -103,7 +108,7 @@ def _upper(n: int) -> np.ndarray:
 
 def _sqnorm(x: np.ndarray) -> np.ndarray:
     """|x|^2 along the last axis; the same reduction for (P, 3) and (n, n, 3) inputs (bit-identical per row)."""
-    return (x * x).sum(axis=-1)
+    return _SUM(x * x, axis=-1)
 
 
 def neighbour_pairs(p: np.ndarray, r_d: float, method: str = "auto") -> tuple[np.ndarray, np.ndarray, np.ndarray,
@@ -196,7 +201,7 @@ def collision_avoidance(
     i, j, p_ij, d = neighbour_pairs(p, r_d, method)
     if i.size == 0:
         return np.zeros((n, 3))
-    if d.min() > _EPS:
+    if _MIN(d) > _EPS:
         unit = p_ij / d[:, None]
     else:
         unit = np.empty_like(p_ij)
@@ -267,7 +272,7 @@ def flight_direction(p: np.ndarray, v: np.ndarray, targets: np.ndarray) -> np.nd
     front of an obstacle it does not see)."""
     p, v, targets = _as_array(p), _as_array(v), _as_array(targets)
     slow = _norm_rows(v) <= MIN_SPEED
-    if not slow.any():
+    if not _ANY(slow, axis=None):
         return v
     return np.where(slow[:, None], targets - p, v)
 
@@ -278,7 +283,7 @@ def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, rel: np.ndarra
     n = p.shape[0]
     heading = flight_direction(p, v, targets)
     det = _detect(rel, dist, radii, heading, control.r_d, control.fov_deg)
-    if not det.any():
+    if not _ANY(det, axis=None):
         return targets, np.zeros(n, dtype=bool)
     ui, ok = np.nonzero(det)  # detected pairs
     vu, rad = heading[ui], radii[ok]
@@ -349,11 +354,11 @@ def _repulsion(v: np.ndarray, rel: np.ndarray, dc: np.ndarray, radii: np.ndarray
     d = dc - radii[None, :]
     r_o = control.r_s + SAFETY_RANGE_FRACTION * (control.r_d - control.r_s)
     near = d < r_o
-    if not near.any():
+    if not _ANY(near, axis=None):
         return np.zeros((n, 3))
     ui, ok = np.nonzero(near)
     rel_n, dc_n = rel[ui, ok], dc[ui, ok]
-    if dc_n.min() > _EPS:
+    if _MIN(dc_n) > _EPS:
         unit = rel_n / dc_n[:, None]
     else:
         unit = np.empty((ui.size, 3))
@@ -422,7 +427,7 @@ def control_law(
         dc = _norm_rows(rel)
         # Detection needs |p - c| < radius + r_d and the safety term |p - c| - radius < r_o < r_d:
         # when no UAV is that close to any obstacle, both contribute exactly nothing.
-        if (dc < radii + control.r_d).any():
+        if _ANY(dc < radii + control.r_d, axis=None):
             use_targets, _ = _waypoints(p, v, _as_array(targets), rel, dc, radii, control)
             if control.obstacle_repulsion:
                 u_obs = _repulsion(v, rel, dc, radii, control)

@@ -92,7 +92,7 @@ _NO_SPIKES.setflags(write=False)
 def _finite_vector(u: np.ndarray | Sequence[float], n_out: int) -> np.ndarray:
     """``u`` as a float array of shape (n_out,), or ValueError."""
     u_arr = np.asarray(u, dtype=float)
-    if u_arr.shape != (n_out,) or not math.isfinite(float(np.abs(u_arr).max())):
+    if u_arr.shape != (n_out,) or not math.isfinite(float(np.maximum.reduce(np.abs(u_arr)))):
         raise ValueError(f"u: must be {n_out} finite numbers (got {u!r})")
     return u_arr
 
@@ -215,7 +215,7 @@ class SpikeCodingNetwork:
         Q *= self.a
         ops += 1 + o
         if learned:
-            Q += self.dt * (self.W * psi).sum(axis=1)
+            Q += self.dt * np.add.reduce(self.W * psi, axis=1)  # = .sum(axis=1), without the wrapper
             ops += o * p + 2 * o
         self.s *= self.a
         ops += 1
@@ -288,7 +288,7 @@ class SpikeCodingNetwork:
                 fired = np.array(fired_l, dtype=np.int64)
             self.V0, self.c = V, 1.0
             self.Q = np.zeros(o)
-            self.rho = float((np.minimum(T, T - V) / self.d_norm).min())
+            self.rho = float(np.minimum.reduce(np.minimum(T, T - V) / self.d_norm))
             ops += 4 * n
         if self.s < _RENORM_BELOW:
             self.rb *= self.s
