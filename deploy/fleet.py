@@ -42,7 +42,8 @@ from deploy.sim import LinkCounters, SimResult
 START_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
 TICK_WINDOW = 8  # ticks the clock may send ahead of the slowest edge
-RESEND_S = 1.0  # a tick not done after this long is sent again (answered from the services' caches)
+RESEND_S = 5.0  # a tick not done after this long is sent again (answered from the services' caches);
+# after a router restart the outstanding ticks are re-sent at once (messages in flight were lost)
 LEASE_MS = 2000  # Zenoh lease of every session: a frozen (SIGSTOP) process is seen gone after ~2 s
 
 
@@ -406,6 +407,9 @@ def run_fleet(
                         back = _tokens_of(fault.target, fleet, ids, rec)
                         recorder.wait(lambda back=back: back <= rec.alive, START_TIMEOUT_S, procs,
                                       f"{fault.target} to come back after {fault.action}")
+                    if fault.target == "router" and fault.action == "restart":
+                        for payload in ticks[j + 1:]:
+                            transport.put(protocol.tick_key(fleet), payload)
                 if on_batch is not None:
                     on_batch(k0 + n, recorder)
         procs.stopping = True

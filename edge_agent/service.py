@@ -165,8 +165,9 @@ class EdgeService:
 
     def _on_cloud(self, key: str, alive: bool) -> None:
         with self._cond:
+            back = alive and self._cloud_gone  # a cloud that was gone is back (restart, router restart)
             self._cloud_gone = not alive
-            latest = next(reversed(self._tele.values())) if (alive and self._tele) else None
+            latest = next(reversed(self._tele.values())) if (back and self._tele) else None
             self._cond.notify_all()
         if latest is not None:  # a (re)started cloud resumes from our latest telemetry
             self.t.put(protocol.state_key(self.fleet, self.uav), latest)
