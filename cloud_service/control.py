@@ -71,7 +71,8 @@ _EPS = 1e-12
 #: The obstacle safety term acts within r_s + SAFETY_RANGE_FRACTION (r_d - r_s) of a surface.
 SAFETY_RANGE_FRACTION = 0.5
 #: Up to this many UAVs `neighbour_pairs` uses the exact dense pairwise path instead of a k-d tree.
-DENSE_MAX_N = 64
+DENSE_MAX_N = 40  # measured crossover with the k-d tree path: ~40-48 UAVs
+_DENSE_3D_MAX_N = 16  # up to here the dense path uses one (n, n, 3) difference array (fewest calls)
 #: The k-d tree is queried slightly beyond r_d, then pairs are filtered with our own distance, so
 #: both paths decide |p_ij| < r_d from the same floating-point distance.
 _TREE_SLACK = 1e-9
@@ -122,11 +123,23 @@ def neighbour_pairs(p: np.ndarray, r_d: float, method: str = "auto") -> tuple[np
     n = p.shape[0]
     if method == "auto":
         method = "dense" if n <= DENSE_MAX_N else "tree"
-    if method == "dense":
+    if method == "dense" and n <= _DENSE_3D_MAX_N:
         diff = p[None, :, :] - p[:, None, :]  # diff[i, j] = p_j - p_i
-        d_all = np.sqrt(_sqnorm(diff))
+        d_all = np.sqrt(_SUM(diff * diff, axis=-1))  # add.reduce of 3: (x^2 + y^2) + z^2, as below
         i, j = np.nonzero((d_all < r_d) & _upper(n))
         return i, j, diff[i, j], d_all[i, j]
+    if method == "dense":
+        # one (n, n) array per axis: past a few dozen UAVs an (n, n, 3) array's 3-long inner
+        # loops cost ~10x more per element
+        d2 = None
+        for axis in range(3):
+            c = p[:, axis]
+            dc = c[None, :] - c[:, None]  # p_j - p_i along this axis, the same subtraction as below
+            dc *= dc
+            d2 = dc if d2 is None else d2 + dc
+        d_all = np.sqrt(d2)
+        i, j = np.nonzero((d_all < r_d) & _upper(n))
+        return i, j, p[j] - p[i], d_all[i, j]
     if method != "tree":
         raise ValueError(f"neighbour_pairs: method must be 'auto', 'dense' or 'tree' (got {method!r})")
     pairs = cKDTree(p).query_pairs(r_d * (1.0 + _TREE_SLACK), output_type="ndarray")
@@ -137,9 +150,15 @@ def neighbour_pairs(p: np.ndarray, r_d: float, method: str = "auto") -> tuple[np
     order = np.argsort(i * n + j, kind="stable")
     i, j = i[order], j[order]
     p_ij = p[j] - p[i]
-    d = np.sqrt(_sqnorm(p_ij))
+    d = np.sqrt(_pair_sqnorm(p_ij))
     keep = d < r_d  # eq. 6 is strict
     return i[keep], j[keep], p_ij[keep], d[keep]
+
+
+def _pair_sqnorm(p_ij: np.ndarray) -> np.ndarray:
+    """(x^2 + y^2) + z^2 per row, in that order (the dense path's per-axis sums)."""
+    x, y, z = p_ij[:, 0], p_ij[:, 1], p_ij[:, 2]
+    return (x * x + y * y) + z * z
 
 
 def _pair_sums(i: np.ndarray, j: np.ndarray, f: np.ndarray, n: int) -> np.ndarray:

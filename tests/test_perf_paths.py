@@ -104,7 +104,7 @@ def test_control_law_scaled_fleet_matches_plain():
                           _plain_control_law(p, v, tg, np.zeros(3), CTRL, FLOCK.obstacles))
 
 
-@pytest.mark.parametrize("n", [2, 5, 64, 65, 200])
+@pytest.mark.parametrize("n", [2, 5, 16, 17, 40, 41, 200])
 def test_min_pair_distance_paths(n):
     rng = np.random.default_rng(n)
     p = rng.random((n, 3)) * 10.0
