@@ -116,9 +116,11 @@ def neighbour_pairs(p: np.ndarray, r_d: float, method: str = "auto") -> tuple[np
                                                                                 np.ndarray]:
     """All pairs of eq. 6's neighbourhood, ``(i, j, p_ij, d)`` with i < j and d = |p_j - p_i| < r_d.
 
-    Pairs are in lexicographic (i, j) order. ``method``: ``"dense"`` (an (n, n, 3) difference
-    array; O(n^2) memory, fastest for small n), ``"tree"`` (``cKDTree.query_pairs``; O(n log n)
-    plus the pairs) or ``"auto"`` (dense for n <= ``DENSE_MAX_N``). Both give identical arrays.
+    Pairs are in lexicographic (i, j) order. ``method``: ``"dense"`` (all n^2 differences: one
+    (n, n, 3) array up to 16 UAVs, then one (n, n) array per axis; fastest for small n), ``"tree"``
+    (``cKDTree.query_pairs``; O(n log n) plus the pairs) or ``"auto"`` (dense for
+    n <= ``DENSE_MAX_N``). All give identical arrays: the same subtractions p_j - p_i and the same
+    (x^2 + y^2) + z^2 before the square root.
     """
     n = p.shape[0]
     if method == "auto":
