@@ -157,3 +157,43 @@ def test_short_fleet_through_the_secured_router(secured, tmp_path, monkeypatch):
     np.testing.assert_allclose(result.record.edge_p, sim.record.edge_p, rtol=0, atol=1e-12)
     assert np.array_equal(result.counters.ref_bytes, sim.counters.ref_bytes)
     assert result.timings["edge_rejected"] == 0
+
+
+def test_fleet_view_table_from_liveliness_and_telemetry():
+    """deploy.status.FleetView on a LocalBus: tokens, telemetry and references make the rows."""
+    from common import auth
+    from common.transport import LocalBus
+    from deploy.status import FleetView
+
+    bus = LocalBus()
+    view = FleetView(bus.transport(), "f", clock=lambda: 10.0)
+    t = bus.transport()
+    t.declare_token(P.cloud_alive_key("f"))
+    token = t.declare_token(P.uav_alive_key("f", 2))
+    t.put(P.state_key("f", 2), P.StateBatch(uav=2, seq=0, step0=4, n=1, p=np.ones((2, 3)), v=np.zeros((2, 3)),
+                                            u_hat=np.zeros((1, 3)), spikes=[3], rejected=5).encode())
+    t.put(P.ref_key("f", 2), auth.sign(P.Reference(uav=2, step=4, seq=0, u=np.zeros(3)), bytes(32)).encode())
+    t.put(P.state_key("f", 2), b"garbage")
+    assert view.up(0) and not view.up(2)
+    row = view.uavs[2]
+    assert row.alive and row.step == 5 and row.rejected == 5 and row.ref_msgs == 1 and row.signed
+    token.undeclare()
+    assert not view.uavs[2].alive and view.uavs[2].seen_alive
+    from rich.console import Console
+
+    console = Console(record=True, width=200)
+    console.print(view.table(expect=3))
+    text = console.export_text()
+    assert "cloud up" in text and "uav 2" in text and "gone" in text and "not seen" in text
+    assert "1 undecodable" in text
+    view.close()
+
+
+def test_cli_fleet_status_once_with_monitor_role(secured):
+    kit, _ = secured
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "fleet", "status", "--zenoh-config",
+                           str(kit.client("monitor")), "--once", "--duration", "0.5", "--expect", "2"],
+                          capture_output=True, text=True, timeout=30, cwd=ROOT,
+                          env={**__import__("os").environ, "COLUMNS": "200"})
+    assert proc.returncode == 1, proc.stdout + proc.stderr  # nothing runs: the cloud and UAVs 1-2 are not up
+    assert "cloud DOWN" in proc.stdout and "uav 2" in proc.stdout
