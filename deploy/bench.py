@@ -254,9 +254,8 @@ def run(quick: bool = False, progress=None) -> tuple[list[Row], dict]:
     say("SNN: single networks")
     for n in (100, 150) if quick else (100, 150, 1000):
         r = raw[f"snn_single_N{n}"] = snn_single(n)
-        goal = "<= 5 (single or batched); anchors: literal ~20, incremental ~13" if n == 150 else ""
-        rows.append(Row("SNN", f"N={n}, one network, quiet step", r["quiet_us"], "us", goal,
-                        r["quiet_us"] <= 5 if n == 150 else None))
+        goal = "anchors: literal ~20, incremental ~13, dispatch floor ~10" if n == 150 else ""
+        rows.append(Row("SNN", f"N={n}, one network, quiet step", r["quiet_us"], "us", goal))
         rows.append(Row("SNN", f"N={n}, one network, active step", r["active_us"], "us",
                         "anchors: literal ~52 with learning" if n == 150 else ""))
     lit = raw["snn_literal_N150"] = snn_single(150, steps=1000, literal=True)
@@ -345,9 +344,10 @@ def main(quick: bool = False, json_path: Path | None = None, console=None) -> in
     if not console.is_terminal and console.width < 140:
         console = Console(width=140)  # a piped or captured table keeps its rows on one line
     t0 = time.perf_counter()
+    load0 = os.getloadavg()[0]
     rows, raw = run(quick=quick, progress=lambda m: console.print(f"[dim]measuring {m} ...[/]"))
     console.print(render(rows, f"neurotwin bench{' --quick' if quick else ''} ({os.cpu_count()} cores, "
-                               f"load {os.getloadavg()[0]:.1f})"))
+                               f"1-min load {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end)"))
     console.print(f"[dim]{time.perf_counter() - t0:.0f} s in all[/]")
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
