@@ -207,8 +207,10 @@ def fleet_run(scenario: Scenario) -> dict[str, float]:
             finish_run(scenario, result, "fleet", t_fleet, None, True, run_dir=run_dir)
         t_report = time.perf_counter() - t1
     step = float(result.timings["stepping_s"])
-    return {"wall_s": t_fleet + t_report, "startup_s": float(result.timings["startup_s"]), "stepping_s": step,
-            "report_s": t_report, "steps": scenario.steps, "sim_per_wall": scenario.steps * scenario.dt / step,
+    startup = float(result.timings["startup_s"])
+    return {"wall_s": t_fleet + t_report, "startup_s": startup, "stepping_s": step,
+            "stop_s": t_fleet - startup - step, "report_s": t_report, "steps": scenario.steps,
+            "sim_per_wall": scenario.steps * scenario.dt / step,
             "edge_rss_mb": (float(np.median(rss)) / 1024.0) if rss else math.nan}
 
 
@@ -310,6 +312,7 @@ def run(quick: bool = False, progress=None) -> tuple[list[Row], dict]:
             rows.append(Row("fleet", f"{name} wall (start-up + stepping + report)", r["wall_s"], "s"))
             rows.append(Row("fleet", f"{name} start-up", r["startup_s"], "s"))
             rows.append(Row("fleet", f"{name} stepping", r["stepping_s"], "s"))
+            rows.append(Row("fleet", f"{name} stop and collect (processes, summaries)", r["stop_s"], "s"))
             rows.append(Row("fleet", f"{name} report writing", r["report_s"], "s"))
             rows.append(Row("fleet", f"{name} Zenoh overhead per lockstep step", overhead, "us",
                             "anchor: round trip ~97 us, put ~2-3 us"))
