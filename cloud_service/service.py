@@ -150,8 +150,10 @@ class CloudService:
                     log.warning("tick %d: telemetry missing, twins run on", tick.seq)
                     break
                 self._cond.wait(min(left, 0.5))
-            reports = {u: self._states.get(u, {}).get(s) for u, s in tick.need_states.items()}
             noted = {u for u, s in tick.need_states.items() if (u, s) in self._state_fates}
+            # telemetry the chaos layer delayed or corrupted is not used even if it is here (its arrival
+            # time would decide the run): that batch the twin runs open loop
+            reports = {u: None if u in noted else self._states.get(u, {}).get(s) for u, s in tick.need_states.items()}
         resuming = self._last_tick < 0 and tick.step0 > 0
         members = set(tick.active) if tick.active else set(sc.uav_ids)
         # from the second tick on: the UAVs that stepped the previous tick (telemetry here or lost on the way)

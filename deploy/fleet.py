@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -133,6 +134,7 @@ class FleetRecorder:
         self.cond = threading.Condition()
         self.state_seen: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}  # uav -> state seqs
         self.alive_before_router: set[str] = set()
+        self.chaos_stats: dict[str, Any] = {}  # role -> chaos.commands.ChaosStats
         self.modes: list[tuple[int, int, int]] = []  # (uav, end step, mode) from each telemetry batch
         self.state_fates: set[tuple[int, int]] = set()  # (uav, seq) of telemetry chaos did not deliver
         self.log_steps: dict[int, int] = {i: 0 for i in range(1, n + 1)}  # steps of flight log received
@@ -147,6 +149,7 @@ class FleetRecorder:
             transport.subscribe(harness.cloud_record_key(fleet), self._on_cloud_record),
             transport.subscribe(harness.edge_summary_key(fleet, "*"), self._on_summary),
             transport.subscribe(harness.fate_key(fleet), self._on_fate),
+            transport.subscribe(protocol.chaos_key(fleet, "stats", "*"), self._on_chaos_stats),
             transport.watch_liveliness(protocol.fleet_prefix(fleet) + "/**", self._on_alive),
         ]
 
@@ -211,6 +214,15 @@ class FleetRecorder:
                 self.state_fates.add((note.uav, note.seq))
                 self.cond.notify_all()
 
+    def _on_chaos_stats(self, key: str, payload: bytes) -> None:
+        from chaos.commands import decode_stats
+
+        stats = self.stats.decode(decode_stats, payload)
+        if stats is not None:
+            with self.cond:
+                self.chaos_stats[stats.role] = stats
+                self.cond.notify_all()
+
     def _on_summary(self, key: str, payload: bytes) -> None:
         s = self.stats.decode(harness.decode_edge_summary, payload)
         if s is not None:
@@ -260,6 +272,14 @@ class PlannedFault:
     step: int
     action: str
     target: str
+
+
+def _newest(procs: ProcessGroup) -> list[ManagedProcess]:
+    """The newest process of every name (a restarted process replaces its predecessor)."""
+    newest: dict[str, ManagedProcess] = {}
+    for p in procs.procs:
+        newest[p.name] = p
+    return list(newest.values())
 
 
 def edge_groups(ids: list[int], per_process: int) -> list[list[int]]:
@@ -335,8 +355,11 @@ def run_fleet(
         auth.write_key_file(key_file)
         common_args = ["--connect", endpoint, "--fleet", fleet, "--scenario-file", str(scenario_path),
                        "--log-level", log_level, "--fleet-key-file", str(key_file), "--lease-ms", str(lease_ms)]
-        if chaos_plan is not None:
-            common_args += ["--chaos-plan", str(chaos_plan)]
+        if chaos_plan is None:  # every fleet has chaos links (an empty plan), so `chaos inject` works
+            chaos_plan = run_dir / "chaos_plan.toml"
+            if not chaos_plan.exists():
+                chaos_plan.write_text("# no planned faults; runtime commands (neurotwin chaos inject) apply\n")
+        common_args += ["--chaos-plan", str(chaos_plan)]
         if realtime:
             common_args += ["--realtime"]
         argv["cloud"] = python_argv("deploy.process", "cloud", *common_args)
@@ -425,6 +448,9 @@ def run_fleet(
             recorder.wait(lambda: rec.cloud_steps >= steps and all(rec.log_steps[u] >= steps for u in final_members),
                           1.0 if applied else STEP_TIMEOUT_S, procs, "the flight records")
         t_step = time.perf_counter() - t1
+        with contextlib.suppress(FleetError):  # the links' counters come with the stop tick
+            recorder.wait(lambda: len(rec.chaos_stats) >= 1 + len(ids) or applied, 1.0, procs, "chaos counters")
+        alive_at_end = {p.name: p.popen.poll() is None or p.popen.returncode == 0 for p in _newest(procs)}
     finally:
         if recorder is not None:
             recorder.close()
@@ -446,7 +472,12 @@ def run_fleet(
         snn_ops=[by_id[u].snn_ops if u in by_id else 0 for u in ids],
         ann_ops_per_step=[by_id[u].ann_ops_per_step if u in by_id else 0 for u in ids],
         timings={"startup_s": t_start, "stepping_s": t_step, "rejected": recorder.stats.rejected_total,
-                 "edge_rejected": sum(s.rejected for s in sums), "process_faults": applied},
+                 "edge_rejected": sum(s.rejected for s in sums), "process_faults": applied,
+                 "alive_at_end": alive_at_end,
+                 "chaos_stats": [recorder.chaos_stats[r].__dict__ | {"links": {k: dict(v) for k, v in
+                                 recorder.chaos_stats[r].links.items()}, "faults": {k: dict(v) for k, v in
+                                 recorder.chaos_stats[r].faults.items()}, "commands": list(
+                                 recorder.chaos_stats[r].commands)} for r in sorted(recorder.chaos_stats)]},
     )
 
 

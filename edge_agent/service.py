@@ -127,11 +127,12 @@ class EdgeService:
                     self._cond.notify_all()
                 return
         with self._cond:
-            if ref.step < self._step:
+            note = self._fates.get(ref.seq)
+            if ref.step < self._step or (note is not None and note.fate == "delayed"):
                 if ref.seq <= self._last_ref_seq:
                     self.stats.reject(protocol.ProtocolError("old reference (seq not newer)", "seq"))
                     return
-                self._late[ref.seq] = ref  # delayed: applied at its release step (lockstep)
+                self._late[ref.seq] = ref  # delayed: applied at its release step (lockstep), next step (realtime)
             else:
                 self._refs[ref.step] = ref
             self._cond.notify_all()
@@ -214,7 +215,11 @@ class EdgeService:
         if due:  # a delayed reference is released at this step: wait for it to arrive
             self._wait(lambda: all(s in self._late or s in self._refused for s in due), WAIT_S)
         with self._cond:
-            found = [r for r in (self._refs.pop(k, None), *(self._late.pop(s, None) for s in due)) if r]
+            on_time = self._refs.pop(k, None)
+            if on_time is not None and on_time.seq in self._fates and self._fates[on_time.seq].fate == "delayed":
+                self._late[on_time.seq] = on_time  # its note came after it: it belongs to its release step
+                on_time = None
+            found = [r for r in (on_time, *(self._late.pop(s, None) for s in due)) if r]
             for old in [s for s in self._refs if s < k]:
                 del self._refs[old]
         return found
