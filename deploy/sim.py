@@ -8,7 +8,7 @@ against.
 Per batch ``(k0, n)``:
 1. with twin sync, the cloud re-anchors each twin to the state its edge reported at step ``k0``;
 2. for each step ``k`` of the batch the cloud computes eq. 10, sends the scheduled references
-   (encoded, decoded) and advances its twin; each edge steps its SNN and plant;
+   (encoded, to count the bytes) and advances its twin; each edge steps its SNN and plant;
 3. each edge reports its telemetry for the batch (`common.harness.telemetry_of`).
 """
 
@@ -23,7 +23,6 @@ import numpy as np
 from cloud_service.core import CloudCore
 from common import auth, protocol
 from common.clock import batch_plan
-from common.harness import telemetry_of
 from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario
 from edge_agent.agent import EdgeCore
@@ -111,9 +110,7 @@ def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | 
                     payload = (auth.sign(ref, fleet_key) if fleet_key is not None else ref).encode()
                     counters.ref_msgs[i] += 1
                     counters.ref_bytes[i] += len(payload)
-                    ref = protocol.decode_reference(payload)
-                    if fleet_key is not None and not auth.verify(ref, fleet_key):  # pragma: no cover
-                        raise AssertionError("sim: a reference failed its own MAC")
+                    # the edge would decode exactly these float64 bits (tests/test_protocol.py)
                     last_ref_seq[i] = ref.seq
                     u_ref = ref.u
                 es = edge.step(u_ref)
@@ -124,17 +121,18 @@ def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | 
                 if es.spikes:
                     raster_rows.append(np.column_stack([np.full(len(es.fired), k), np.full(len(es.fired), i + 1),
                                                         es.fired]))
+        end = k0 + nb
         for i, edge in enumerate(edges):
-            full = protocol.StateBatch(
-                uav=i + 1, seq=int(state_seq[i]), step0=k0, n=nb,
-                p=record.edge_p[k0:k0 + nb + 1, i], v=record.edge_v[k0:k0 + nb + 1, i],
-                u_hat=record.u_hat[k0:k0 + nb, i], spikes=record.spikes[k0:k0 + nb, i].astype(np.int64),
+            # the telemetry the edge sends for this batch (common.harness.telemetry_of: its last step)
+            tele = protocol.StateBatch(
+                uav=i + 1, seq=int(state_seq[i]), step0=end - 1, n=1,
+                p=record.edge_p[end - 1:end + 1, i], v=record.edge_v[end - 1:end + 1, i],
+                u_hat=record.u_hat[end - 1:end, i], spikes=record.spikes[end - 1:end, i].astype(np.int64),
                 weight_updates=edge.snn.weight_updates, mode=edge.mode, ref_seq=int(last_ref_seq[i]), rejected=0)
-            payload = telemetry_of(full).encode()
             state_seq[i] += 1
             counters.state_msgs[i] += 1
-            counters.state_bytes[i] += len(payload)
-            reports[i] = protocol.decode_state(payload)
+            counters.state_bytes[i] += len(tele.encode())
+            reports[i] = tele
         if on_batch is not None:
             on_batch(k0 + nb, record)
     t_step = time.perf_counter() - t1

@@ -131,6 +131,8 @@ class EdgeService:
             if ref.step < self._step or (note is not None and note.fate == "delayed"):
                 if ref.seq <= self._last_ref_seq:
                     self.stats.reject(protocol.ProtocolError("old reference (seq not newer)", "seq"))
+                    self._refused.add(ref.seq)  # a lockstep wait for this (delayed) reference is over
+                    self._cond.notify_all()
                     return
                 self._late[ref.seq] = ref  # delayed: applied at its release step (lockstep), next step (realtime)
             else:
