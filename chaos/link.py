@@ -82,12 +82,14 @@ class ChaosTransport:
         self._commands: list[str] = []
         self._pending: list[tuple[float, int, str, bytes, int]] = []  # (release, order, key, payload, copies)
         self._order = 0
-        self._horizon = -1  # lockstep: the highest step the sender is known to have reached
+        self._horizon = -1  # lockstep: the highest step the sender has reached (its own puts): releases
+        self._tick_horizon = -1  # lockstep: the highest step of the ticks seen (they run ahead)
         self._max_step_sent = -1
         self._closed = False
         self._stopped = False
         self._tick_key = protocol.tick_key(fleet)
         self._fate_key = harness.fate_key(fleet)
+        self._manifest_key = harness.manifest_key(fleet)
         self._subs: list[Subscription] = [inner.subscribe(self._tick_key, self._on_tick_sample)]
         if commands:
             self._subs.append(inner.subscribe(cmd_key(fleet), self._on_command))
@@ -110,7 +112,18 @@ class ChaosTransport:
 
     def now(self) -> float:
         """The link's time: lockstep the next step to come, realtime seconds since ``epoch``."""
-        return float(self._horizon + 1) if self.mode == "lockstep" else self.clock() - self.epoch
+        if self.mode == "lockstep":
+            return float(max(self._horizon, self._tick_horizon) + 1)
+        return self.clock() - self.epoch
+
+    def _on_own_manifest(self, payload: bytes) -> None:
+        """The sender (the cloud) finished a batch: release what is due by its last step."""
+        try:
+            m = harness.decode_manifest(payload)
+        except ProtocolError:
+            return
+        with self._lock:
+            self._release(self._advance(m.step0 + m.n - 1))
 
     def counts(self, link: str) -> dict[str, int]:
         with self._lock:
@@ -130,6 +143,8 @@ class ChaosTransport:
     def put(self, key: str, payload: bytes) -> None:
         link = link_of_key(key)
         if link is None:
+            if key == self._manifest_key and self.mode == "lockstep" and self._pending:
+                self._on_own_manifest(payload)
             self.inner.put(key, payload)
             return
         name, uav, kind = link
@@ -308,7 +323,9 @@ class ChaosTransport:
                 self._pending.clear()
                 self._release(due)
             else:
-                self._release(self._advance(tick.step0 + tick.n - 1))
+                # ticks run ahead of the sender (the clock's window): they move the link's notion of
+                # time for runtime commands, but delayed messages wait for the sender's own steps
+                self._tick_horizon = max(self._tick_horizon, tick.step0 + tick.n - 1)
         if tick.stop:
             _quietly(self.publish_stats)
 

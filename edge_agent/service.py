@@ -177,13 +177,15 @@ class EdgeService:
 
     # ------------------------------------------------------------------ stepping
 
-    def _wait(self, ready: Callable[[], bool], timeout: float) -> bool:
+    def _wait(self, ready: Callable[[], bool], timeout: float, what: str = "") -> bool:
         """Wait until ``ready()`` or the cloud is gone or the timeout; True when ready."""
         deadline = time.monotonic() + timeout
         with self._cond:
             while not ready():
                 left = deadline - time.monotonic()
                 if left <= 0 or self._cloud_gone:
+                    if left <= 0:
+                        log.warning("uav %d: gave up waiting %g s for %s", self.uav, timeout, what or "a message")
                     return ready()
                 self._cond.wait(min(left, 0.5))
             return True
@@ -201,12 +203,13 @@ class EdgeService:
         step0, n = tick.step0, tick.n
         wanted: tuple[int, ...] = ()
         if tick.cloud_up:
-            manifest_ok = self._wait(lambda: tick.seq in self._manifests, WAIT_S)
+            manifest_ok = self._wait(lambda: tick.seq in self._manifests, WAIT_S, f"the manifest of tick {tick.seq}")
             with self._cond:
                 manifest = self._manifests.pop(tick.seq, None)
             wanted = manifest.ref_steps.get(self.uav, ()) if manifest else ()
             if wanted:
-                self._wait(lambda: all(self._ref_settled(s) for s in wanted), WAIT_S)
+                self._wait(lambda: all(self._ref_settled(s) for s in wanted), WAIT_S,
+                           f"references for steps {list(wanted)}")
             elif not manifest_ok:
                 log.info("uav %d: no manifest for tick %d (cloud silent), flying on the SNN", self.uav, tick.seq)
         return self.run_steps(tick.seq, step0, n, self._lockstep_refs)
@@ -215,7 +218,8 @@ class EdgeService:
         """Lockstep: the reference for step ``k`` and any delayed ones released at ``k``."""
         due = self._delayed_due(k)
         if due:  # a delayed reference is released at this step: wait for it to arrive
-            self._wait(lambda: all(s in self._late or s in self._refused for s in due), WAIT_S)
+            self._wait(lambda: all(s in self._late or s in self._refused for s in due), WAIT_S,
+                       f"delayed references {due} due at step {k}")
         with self._cond:
             on_time = self._refs.pop(k, None)
             if on_time is not None and on_time.seq in self._fates and self._fates[on_time.seq].fate == "delayed":

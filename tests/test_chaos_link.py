@@ -157,24 +157,29 @@ def test_delay_is_released_at_the_release_step_by_the_clock() -> None:
     assert ct.counts("uav/1/ref") == {"sent": 6, "delayed": 2, "delivered": 6}
 
 
-def test_a_wrapped_tick_handler_sees_released_messages_first() -> None:
-    """The service's own tick subscription is wrapped: the link releases before the service steps."""
+def test_delayed_messages_wait_for_the_senders_own_steps_not_for_ticks_running_ahead() -> None:
+    """Ticks run up to a window ahead of the services; a delayed ref is released only when the
+    sender itself reaches its release step (so its arrival never depends on timing)."""
     bus, ct, wire = setup('[[faults]]\nkind = "delay"\ndelay = 5\nuav = 1\nend = 1')
-    seen: list[tuple] = []
-    ct.subscribe(P.tick_key(FLEET), lambda k, p: seen.append(("tick", P.decode_tick(p).step0, len(wire.of("ref")))))
     clock = bus.transport()
-    run_cloud(ct, 7, clock=clock)
-    # at tick 5 (step 0 + 5) the held ref is already on the wire when the service's handler runs
-    assert seen[5] == ("tick", 5, 5)
+    for k in range(10):  # the whole window of ticks is out before the cloud steps
+        clock.put(P.tick_key(FLEET), tick(k, k))
+    ct.put(P.ref_key(FLEET, 1), ref(1, 0))
+    assert not wire.of("ref")  # held: the cloud has not reached step 5 yet, whatever the ticks say
+    for k in range(1, 7):
+        ct.put(P.ref_key(FLEET, 1), ref(1, k))
     assert [x[2] for x in wire.of("ref")] == [1, 2, 3, 4, 0, 5, 6]
 
 
-def test_delay_within_a_batch_is_released_at_once_with_its_note() -> None:
-    """Batches of 5 steps: a 2-step delay of the batch's first ref lands inside the same batch."""
+def test_delay_within_a_batch_is_released_by_the_senders_manifest() -> None:
+    """Batches of 5 steps: a 2-step delay of the batch's first ref lands inside the same batch; it
+    goes out when the cloud closes the batch (its manifest), after its fate note."""
     bus, ct, wire = setup('[[faults]]\nkind = "delay"\ndelay = 2')
     ct.put(P.tick_key(FLEET), tick(0, 0, n=5))
     ct.put(P.ref_key(FLEET, 1), ref(1, 0))
-    assert wire.log[1:] == [("fate", "ref", 1, 0, "delayed", 2), ("ref", 1, 0)]
+    assert wire.log[1:] == [("fate", "ref", 1, 0, "delayed", 2)]
+    ct.put(H.manifest_key(FLEET), H.CloudManifest(tick_seq=0, step0=0, n=5, ref_steps={1: [0]}).encode())
+    assert wire.of("ref") == [("ref", 1, 0)]
 
 
 def test_state_delay_uses_the_batch_last_step_and_stop_tick_flushes() -> None:
