@@ -241,7 +241,7 @@ class EdgeService:
     def run_steps(self, seq: int, step0: int, n: int, refs_for: Callable[[int], list[Reference]],
                   pace: Callable[[int], None] | None = None) -> StateBatch:
         """Step ``n`` steps from ``step0`` taking references from ``refs_for(k)`` (after
-        ``pace(k)``, realtime); publish telemetry with ``seq``, log, checkpoint."""
+        ``pace(k)``, realtime); publish telemetry with ``seq``, log, checkpoint. Returns the telemetry."""
         core = self.core
         p = np.empty((n + 1, 3))
         v = np.empty((n + 1, 3))
@@ -276,10 +276,11 @@ class EdgeService:
                 if note.fate != "delayed" or note.release_step < end:
                     self._fates.pop(note.seq, None)
         mode = max(modes, key=lambda m: MODE_CODES[m]) if modes else core.mode
-        batch = StateBatch(uav=self.uav, seq=seq, step0=step0, n=n, p=p, v=v, u_hat=u_hat,
-                           spikes=spikes, weight_updates=core.snn.weight_updates, mode=mode,
+        # the control-link telemetry is the batch's last step (common.harness.telemetry_of), built directly
+        batch = StateBatch(uav=self.uav, seq=seq, step0=end - 1, n=1, p=p[-2:], v=v[-2:], u_hat=u_hat[-1:],
+                           spikes=spikes[-1:], weight_updates=core.snn.weight_updates, mode=mode,
                            ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
-        payload = harness.telemetry_of(batch).encode()
+        payload = batch.encode()
         with self._cond:
             self._tele[seq] = payload
             while len(self._tele) > CACHE_TICKS:
