@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -333,7 +334,9 @@ def run_fleet(
     run_dir.mkdir(parents=True, exist_ok=True)
     scenario_path = run_dir / "scenario.toml"
     scenario_path.write_text(dumps(scenario), encoding="utf-8")
-    (run_dir / "checkpoints").mkdir(exist_ok=True)
+    for stale in ("checkpoints", "logs"):  # a reused run folder must not resume an older run's agents
+        shutil.rmtree(run_dir / stale, ignore_errors=True)
+    (run_dir / "checkpoints").mkdir()
     procs = ProcessGroup(run_dir / "logs")
     transport: ZenohTransport | None = None
     recorder: FleetRecorder | None = None

@@ -125,3 +125,13 @@ def test_agents_sharing_a_host_process_give_the_same_run(short_flock, fleet_and_
                                                                      "router.log"]
     assert np.array_equal(hosted.record.spikes, sim.record.spikes)
     np.testing.assert_allclose(hosted.record.edge_p, sim.record.edge_p, rtol=0, atol=1e-12)
+
+
+def test_a_reused_run_folder_starts_fresh(tmp_path):
+    sc = load_builtin("flock6").with_steps(60)
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "edge1.npz").write_bytes(b"an older run's checkpoint")
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "edge1.log").write_text("older run\n")
+    run_fleet(sc, tmp_path)
+    assert "older run" not in (tmp_path / "logs" / "edge1.log").read_text()
