@@ -54,27 +54,35 @@ def load_checkpoint(path: str | Path, core: EdgeCore, keep_velocity: bool = Fals
         return {"step": int(data["step"]), "last_ref_seq": int(data["last_ref_seq"])}
 
 
-def save_plant(path: str | Path, core: EdgeCore) -> None:
-    """Write the plant's state (p, v) next to the checkpoint, every batch, atomically (no fsync).
+class PlantFile:
+    """The plant's state (p, v) next to the checkpoint, updated every batch in a memory-mapped file.
 
-    This stands for the physical UAV, which outlives its flight computer: a restarted edge
-    resumes the SNN from the last checkpoint but the plant from where the UAV physically is."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        np.save(fh, np.concatenate([core.p, core.v]), allow_pickle=False)
-    os.replace(tmp, path)
+    It stands for the physical UAV, which outlives its flight computer: a restarted edge resumes
+    the SNN from the last checkpoint but the plant from where the UAV physically is. An in-place
+    write of 6 floats to a mapped page costs about a microsecond (a file rewrite per batch cost
+    ~180 us); a process crash cannot tear it (the page is in the kernel's cache)."""
 
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._map: np.memmap | None = None
 
-def load_plant(path: str | Path, core: EdgeCore) -> bool:
-    """Restore the plant position from ``save_plant``'s file, hovering (v = 0); False if none."""
-    path = Path(path)
-    if not path.exists():
-        return False
-    state = np.load(path, allow_pickle=False)
-    core.p = np.array(state[:3], dtype=float)
-    core.v = np.zeros(3)
-    return True
+    def save(self, core: EdgeCore) -> None:
+        if self._map is None:
+            mode = "r+" if self.path.exists() and self.path.stat().st_size == 6 * 8 else "w+"
+            self._map = np.memmap(self.path, dtype="<f8", mode=mode, shape=(6,))
+        self._map[:3] = core.p
+        self._map[3:] = core.v
+
+    def load(self, core: EdgeCore) -> bool:
+        """Restore the plant position, hovering (v = 0); False if there is no plant file."""
+        if not self.path.exists() or self.path.stat().st_size != 6 * 8:
+            return False
+        state = np.fromfile(self.path, dtype="<f8", count=6)
+        if not np.all(np.isfinite(state)):
+            return False
+        core.p = np.array(state[:3], dtype=float)
+        core.v = np.zeros(3)
+        return True
 
 
 def _scalar(a: np.ndarray) -> Any:

@@ -38,7 +38,7 @@ from common.records import MODE_CODES
 from common.scenario import Scenario
 from common.transport import Transport
 from edge_agent.agent import EdgeCore
-from edge_agent.checkpoint import load_checkpoint, load_plant, save_checkpoint, save_plant
+from edge_agent.checkpoint import PlantFile, load_checkpoint, save_checkpoint
 
 log = logging.getLogger("neurotwin.edge")
 
@@ -88,12 +88,12 @@ class EdgeService:
         self._log_seq = 0
         self._raster_steps: list[np.ndarray] = []
         self._raster_neurons: list[np.ndarray] = []
-        self._plant_file = Path(f"{checkpoint}.plant") if checkpoint is not None else None
+        self._plant = PlantFile(f"{checkpoint}.plant") if checkpoint is not None else None
         if checkpoint is not None and Path(checkpoint).exists():
             info = load_checkpoint(checkpoint, self.core)
             self.resumed_from = info["step"]
             self._last_ref_seq = info["last_ref_seq"]
-            where = "where the UAV is" if load_plant(self._plant_file, self.core) else "the checkpointed position"
+            where = "where the UAV is" if self._plant.load(self.core) else "the checkpointed position"
             log.warning("uav %d: resumed the SNN from its checkpoint of step %d, the plant from %s", uav_id,
                         info["step"], where)
         self._subs = [
@@ -291,8 +291,8 @@ class EdgeService:
             self._log_u_hat[step0:end], self._log_spikes[step0:end] = u_hat, spikes
             if end - self._log_from >= LOG_CHUNK_STEPS:
                 self.flush_log(end)
-        if self.checkpoint is not None:
-            save_plant(self._plant_file, core)
+        if self._plant is not None:
+            self._plant.save(core)
             if (end // CHECKPOINT_EVERY) > (step0 // CHECKPOINT_EVERY):
                 save_checkpoint(self.checkpoint, core, end, self._last_ref_seq)
         return batch
