@@ -90,7 +90,10 @@ class ChaosTransport:
         self._tick_key = protocol.tick_key(fleet)
         self._fate_key = harness.fate_key(fleet)
         self._manifest_key = harness.manifest_key(fleet)
-        self._subs: list[Subscription] = [inner.subscribe(self._tick_key, self._on_tick_sample)]
+        # the link's own tick subscription, until the service subscribes to ticks (then the
+        # service's handler is wrapped and feeds the link first: one delivery per tick, not two)
+        self._tick_sub: Subscription | None = inner.subscribe(self._tick_key, self._on_tick_sample)
+        self._subs: list[Subscription] = []
         if commands:
             self._subs.append(inner.subscribe(cmd_key(fleet), self._on_command))
         self._releaser: threading.Thread | None = None
@@ -267,7 +270,12 @@ class ChaosTransport:
                 self._on_tick_sample(key, payload)
             handler(key, payload)
 
-        return self.inner.subscribe(key_expr, tick_first)
+        sub = self.inner.subscribe(key_expr, tick_first)
+        with self._lock:
+            own, self._tick_sub = self._tick_sub, None
+        if own is not None:
+            _quietly(own.undeclare)
+        return sub
 
     def declare_token(self, key: str) -> Token:
         return self.inner.declare_token(key)
@@ -292,7 +300,7 @@ class ChaosTransport:
                 self._links.setdefault(name, Counter())["expired"] += 1
             self._pending.clear()
             self._cond.notify_all()
-        for sub in self._subs:
+        for sub in [*self._subs, *([self._tick_sub] if self._tick_sub is not None else [])]:
             _quietly(sub.undeclare)
         _quietly(self.publish_stats)
         if self._releaser is not None:
