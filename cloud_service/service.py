@@ -36,7 +36,7 @@ from common.transport import Transport
 
 log = logging.getLogger("neurotwin.cloud")
 
-RECORD_CHUNK_STEPS = 250  # cloud-record chunk size (harness traffic, sent to the recorder)
+RECORD_CHUNK_STEPS = 250  # cloud-record chunk size (harness traffic, sent to the recorder), at most
 WAIT_S = 10.0  # longest wait for telemetry a tick names (then the twin runs on without it)
 CACHE_TICKS = 16  # ticks whose output is kept for re-sending
 
@@ -58,6 +58,8 @@ class CloudService:
         self._alive: set[int] = set()
         self._ticks: queue.Queue[protocol.Tick] = queue.Queue()
         self._record: list[tuple] = []  # batches not yet sent to the recorder
+        # a chunk of the record stays well under the wire's 1 MiB payload limit (4 arrays of 3 floats per UAV)
+        self._chunk_steps = max(1, min(RECORD_CHUNK_STEPS, (512 * 1024) // (scenario.n_uavs * (4 * 3 * 8 + 1))))
         self._state_fates: dict[tuple[int, int], harness.FateNote] = {}
         self._last_tick = -1
         self._start: harness.RealtimeStart | None = None
@@ -191,7 +193,7 @@ class CloudService:
         self._put(harness.manifest_key(self.fleet),
                   harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=n, ref_steps=ref_steps).encode())
         self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent))
-        if sum(r[2] for r in self._record) >= RECORD_CHUNK_STEPS:
+        if sum(r[2] for r in self._record) >= self._chunk_steps:
             self.flush_record()
 
     def flush_record(self) -> None:
@@ -254,7 +256,7 @@ class CloudService:
                 self._put(protocol.ref_key(self.fleet, int(i) + 1), ref.encode())
             self._record.append((k, k, 1, cs.u[None], cs.targets[None], np.stack([p_before, core.twin.p]),
                                  np.stack([v_before, core.twin.v]), cs.send[None]))
-            if len(self._record) >= RECORD_CHUNK_STEPS:
+            if len(self._record) >= self._chunk_steps:
                 self.flush_record()
         self.flush_record()
 

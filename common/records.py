@@ -237,9 +237,22 @@ def build_report(
     return report
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every NaN or infinite float replaced by None (JSON has neither); a metric of
+    data that is missing (a UAV that was down the whole run) is reported as null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write JSON so a reader never sees a torn file (temp file + fsync + rename)."""
+    """Write JSON so a reader never sees a torn file (temp file + fsync + rename); NaN/inf -> null."""
     path = Path(path)
+    data = json_safe(data)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
