@@ -30,6 +30,7 @@ import numpy as np
 
 from cloud_service.core import CloudCore
 from common import auth, harness, protocol
+from common.clock import follow_ticks
 from common.protocol import DecodeStats, Reference, StateBatch
 from common.scenario import Scenario, dumps
 from common.transport import Transport
@@ -262,13 +263,7 @@ class CloudService:
 
     def run_lockstep(self, stop: threading.Event) -> None:
         """Follow the clock until a stop tick or ``stop``."""
-        while not stop.is_set():
-            try:
-                tick = self._ticks.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if not self.handle_tick(tick):
-                return
+        follow_ticks(self._ticks, self.handle_tick, stop)
 
     def close(self) -> None:
         for sub in self._subs:

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +17,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from common.files import write_atomic
 from common.scenario import Scenario
 
 REPORT_SCHEMA = 1
@@ -253,13 +252,4 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
     """Write JSON so a reader never sees a torn file (temp file + fsync + rename); NaN/inf -> null."""
     path = Path(path)
     data = json_safe(data)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=2, allow_nan=False)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, lambda fh: json.dump(data, fh, indent=2, allow_nan=False), binary=False)

@@ -9,13 +9,12 @@ a crash at any moment leaves either the old or the new checkpoint, never a torn 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.files import write_atomic
 from edge_agent.agent import EdgeCore
 
 _PREFIX = "snn."
@@ -27,16 +26,7 @@ def save_checkpoint(path: str | Path, core: EdgeCore, step: int, last_ref_seq: i
     arrays: dict[str, Any] = {_PREFIX + k: np.asarray(v) for k, v in core.snn.state_dict().items()}
     arrays.update(p=core.p, v=core.v, step=np.int64(step), last_ref_seq=np.int64(last_ref_seq),
                   uav=np.int64(core.uav_id))
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, lambda fh: np.savez(fh, **arrays))
 
 
 def load_checkpoint(path: str | Path, core: EdgeCore, keep_velocity: bool = False) -> dict[str, int]:

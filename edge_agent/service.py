@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from common import auth, harness, protocol
-from common.clock import batch_plan
+from common.clock import batch_plan, follow_ticks
 from common.protocol import DecodeStats, Reference, StateBatch
 from common.records import MODE_CODES
 from common.scenario import Scenario
@@ -375,13 +375,7 @@ class EdgeService:
 
     def run_lockstep(self, stop: threading.Event) -> None:
         """Follow the clock until the stop tick or ``stop``; publish the summary at the stop tick."""
-        while not stop.is_set():
-            try:
-                tick = self._ticks.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if not self.handle_tick(tick):
-                return
+        follow_ticks(self._ticks, self.handle_tick, stop)
 
     def close(self) -> None:
         for sub in self._subs:
