@@ -21,7 +21,6 @@ re-send what it published for it.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import OrderedDict
@@ -30,9 +29,9 @@ import numpy as np
 
 from cloud_service.core import CloudCore
 from common import auth, harness, protocol
-from common.clock import follow_ticks
-from common.protocol import DecodeStats, Reference, StateBatch
+from common.protocol import Reference, StateBatch
 from common.scenario import Scenario, dumps
+from common.shell import ServiceShell
 from common.transport import Transport
 
 log = logging.getLogger("neurotwin.cloud")
@@ -42,28 +41,23 @@ WAIT_S = 10.0  # longest wait for telemetry a tick names (then the twin runs on 
 CACHE_TICKS = 16  # ticks whose output is kept for re-sending
 
 
-class CloudService:
+class CloudService(ServiceShell):
     """The cloud on the wire. Construct, then `run_lockstep` or `run_realtime` (both block)."""
 
     def __init__(self, transport: Transport, scenario: Scenario, fleet: str = "default", sender: str = "cloud",
                  fleet_key: bytes | None = None):
-        self.t = transport
+        super().__init__(transport, fleet)
         self.scenario = scenario
-        self.fleet = fleet
         self.sender = sender
         self.fleet_key = fleet_key  # set: every reference carries an HMAC (common.auth) the edges check
         self.core = CloudCore(scenario)
-        self.stats = DecodeStats()
-        self._cond = threading.Condition()
         self._states: dict[int, dict[int, StateBatch]] = {}  # uav -> seq -> batch (recent only)
         self._alive: set[int] = set()
-        self._ticks: queue.Queue[protocol.Tick] = queue.Queue()
         self._record: list[tuple] = []  # batches not yet sent to the recorder
         # a chunk of the record stays well under the wire's 1 MiB payload limit (4 arrays of 3 floats per UAV)
         self._chunk_steps = max(1, min(RECORD_CHUNK_STEPS, (512 * 1024) // (scenario.n_uavs * (4 * 3 * 8 + 1))))
         self._state_fates: dict[tuple[int, int], harness.FateNote] = {}
         self._last_tick = -1
-        self._start: harness.RealtimeStart | None = None
         self._out: list[tuple[str, bytes]] = []
         self._cache: OrderedDict[int, list[tuple[str, bytes]]] = OrderedDict()  # tick -> what we put
         self._scenario_bytes = dumps(scenario).encode("utf-8")
@@ -93,11 +87,6 @@ class CloudService:
             for old in [s for s in per_uav if s < batch.seq - 16]:
                 del per_uav[old]
             self._cond.notify_all()
-
-    def _on_tick(self, key: str, payload: bytes) -> None:
-        tick = self.stats.decode(protocol.decode_tick, payload)
-        if tick is not None:
-            self._ticks.put(tick)
 
     def _on_edge(self, key: str, alive: bool) -> None:
         uav = protocol.uav_id_from_key(key)
@@ -167,8 +156,9 @@ class CloudService:
             rejoining = uav in controlled and not core.active[uav - 1]
             if sc.twin.sync or resuming or rejoining:
                 core.twin.reanchor(uav - 1, batch.p[-1], batch.v[-1])
-            if resuming:  # continue the edges' reference sequence numbers (replay protection)
-                core.next_ref_seq[uav - 1] = max(core.next_ref_seq[uav - 1], batch.ref_seq + 1)
+            # never send a sequence number the edge already has (a restarted cloud, a returning
+            # UAV): its replay guard would refuse it
+            core.next_ref_seq[uav - 1] = max(core.next_ref_seq[uav - 1], batch.ref_seq + 1)
         mask = np.array([u in controlled for u in sc.uav_ids])
         if core.set_active(mask, tick.step0):
             log.warning("tick %d: fleet is now %s, CVT re-planned", tick.seq, sorted(controlled))
@@ -211,22 +201,11 @@ class CloudService:
             sent=np.concatenate([p[7] for p in parts]))
         self.t.put(harness.cloud_record_key(self.fleet), rec.encode())
 
-    def _on_start(self, key: str, payload: bytes) -> None:
-        start = self.stats.decode(harness.decode_start, payload)
-        if start is not None:
-            with self._cond:
-                self._start = start
-                self._cond.notify_all()
-
     def run_realtime(self, stop: threading.Event) -> None:
         """Pace on the wall clock from the launcher's start signal: step ``k`` at
         ``epoch + k dt / speed``. Twins are re-anchored to the newest telemetry that has arrived
         (twin sync); membership follows liveliness."""
-        start = None
-        with self._cond:
-            while self._start is None and not stop.is_set():
-                self._cond.wait(0.2)
-            start = self._start
+        start = self.wait_start(stop)
         if start is None:
             return
         sc, core = self.scenario, self.core
@@ -261,11 +240,3 @@ class CloudService:
                 self.flush_record()
         self.flush_record()
 
-    def run_lockstep(self, stop: threading.Event) -> None:
-        """Follow the clock until a stop tick or ``stop``."""
-        follow_ticks(self._ticks, self.handle_tick, stop)
-
-    def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        self._token.undeclare()

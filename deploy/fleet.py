@@ -19,6 +19,7 @@ name and exit status.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import shutil
 import signal
@@ -68,6 +69,16 @@ class ManagedProcess:
         return "\n".join(text[-lines:])
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux to SIGKILL it if the launcher dies (even by SIGKILL),
+    so a killed launcher never leaves a fleet behind."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the launcher's own cleanup still runs
+        pass
+
+
 @dataclass
 class ProcessGroup:
     """The OS processes one launcher started; `stop_all` leaves none behind."""
@@ -81,7 +92,7 @@ class ProcessGroup:
         with open(log_path, "ab") as log:  # append: a restarted process keeps its predecessor's log
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                     start_new_session=True)
+                                     start_new_session=True, preexec_fn=_die_with_parent)
         proc = ManagedProcess(name, popen, log_path)
         self.procs.append(proc)
         return proc

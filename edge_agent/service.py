@@ -22,7 +22,6 @@ where the physical UAV is: a small plant-state file written every batch).
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import OrderedDict
@@ -32,10 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from common import auth, harness, protocol
-from common.clock import batch_plan, follow_ticks
-from common.protocol import DecodeStats, Reference, StateBatch
+from common.clock import batch_plan
+from common.protocol import Reference, StateBatch
 from common.records import MODE_CODES
 from common.scenario import Scenario
+from common.shell import ServiceShell
 from common.transport import Transport
 from edge_agent.agent import EdgeCore
 from edge_agent.checkpoint import PlantFile, load_checkpoint, save_checkpoint
@@ -48,37 +48,33 @@ WAIT_S = 10.0  # longest wait for a message the harness says must come (then ste
 CACHE_TICKS = 16  # telemetry kept for re-sending
 
 
-class EdgeService:
+class EdgeService(ServiceShell):
     """One UAV on the wire. Construct, then `run_lockstep` or `run_realtime` (both block)."""
 
     def __init__(self, transport: Transport, scenario: Scenario, uav_id: int, fleet: str = "default",
                  core: EdgeCore | None = None, checkpoint: Path | None = None, fleet_key: bytes | None = None):
         if not 1 <= uav_id <= scenario.n_uavs:
             raise ValueError(f"--uav {uav_id}: the scenario has UAVs 1..{scenario.n_uavs}")
-        self.t = transport
+        super().__init__(transport, fleet)
         self.scenario = scenario
         self.uav = uav_id
-        self.fleet = fleet
         self.core = core or EdgeCore(scenario, uav_id, scenario.start_positions()[uav_id - 1])
         self.checkpoint = checkpoint
         self.resumed_from: int | None = None
-        self.stats = DecodeStats()
         self.fleet_key = fleet_key  # None: references are not authenticated (no MAC/replay check)
         self._replay = auth.ReplayGuard()
         self._refused: set[int] = set()  # seqs of authentic references refused as replays (settles waits)
-        self._cond = threading.Condition()
+        self._refused_steps: set[int] = set()  # and their steps
         self._refs: dict[int, Reference] = {}  # step -> on-time reference
         self._late: dict[int, Reference] = {}  # seq -> reference that arrived after its step
         self._fates: dict[int, harness.FateNote] = {}  # ref seq -> fate note
         self._fate_steps: dict[int, harness.FateNote] = {}  # ref step -> fate note
         self._manifests: dict[int, harness.CloudManifest] = {}
-        self._ticks: queue.Queue[protocol.Tick] = queue.Queue()
         self._cloud_gone = False  # set when the cloud's token vanishes (not before it was first seen)
         self._last_ref_seq = -1
         self._last_tick = -1
         self._tele: OrderedDict[int, bytes] = OrderedDict()  # tick seq -> telemetry payload
         self._step = 0
-        self._start: harness.RealtimeStart | None = None
         steps = scenario.steps
         self._log_p = np.zeros((steps + 1, 3))
         self._log_v = np.zeros((steps + 1, 3))
@@ -124,6 +120,7 @@ class EdgeService:
                 log.warning("uav %d: rejected reference: %s", self.uav, why)
                 with self._cond:
                     self._refused.add(ref.seq)
+                    self._refused_steps.add(ref.step)
                     self._cond.notify_all()
                 return
         with self._cond:
@@ -132,17 +129,13 @@ class EdgeService:
                 if ref.seq <= self._last_ref_seq:
                     self.stats.reject(protocol.ProtocolError("old reference (seq not newer)", "seq"))
                     self._refused.add(ref.seq)  # a lockstep wait for this (delayed) reference is over
+                    self._refused_steps.add(ref.step)
                     self._cond.notify_all()
                     return
                 self._late[ref.seq] = ref  # delayed: applied at its release step (lockstep), next step (realtime)
             else:
                 self._refs[ref.step] = ref
             self._cond.notify_all()
-
-    def _on_tick(self, key: str, payload: bytes) -> None:
-        tick = self.stats.decode(protocol.decode_tick, payload)
-        if tick is not None:
-            self._ticks.put(tick)
 
     def _on_manifest(self, key: str, payload: bytes) -> None:
         manifest = self.stats.decode(harness.decode_manifest, payload)
@@ -157,13 +150,6 @@ class EdgeService:
             with self._cond:
                 self._fates[note.seq] = note
                 self._fate_steps[note.step] = note
-                self._cond.notify_all()
-
-    def _on_start(self, key: str, payload: bytes) -> None:
-        start = self.stats.decode(harness.decode_start, payload)
-        if start is not None:
-            with self._cond:
-                self._start = start
                 self._cond.notify_all()
 
     def _on_cloud(self, key: str, alive: bool) -> None:
@@ -196,7 +182,7 @@ class EdgeService:
 
     def _ref_settled(self, step: int) -> bool:
         """The reference for ``step`` is here, or its fate note is (lockstep)."""
-        return step in self._refs or step in self._fate_steps
+        return step in self._refs or step in self._fate_steps or step in self._refused_steps
 
     def step_batch(self, tick: protocol.Tick) -> StateBatch:
         """Step the tick's batch with the references the cloud announced, publish telemetry."""
@@ -301,7 +287,7 @@ class EdgeService:
         """Pace on the wall clock from the launcher's start signal: step ``k`` at
         ``epoch + (k + 1/2) dt / speed`` (half a step after the cloud's step ``k``, so its
         reference can arrive), with the newest reference that has arrived; telemetry per batch."""
-        start = self._wait_start(stop)
+        start = self.wait_start(stop)
         if start is None:
             return
         period = self.scenario.dt / start.speed
@@ -318,14 +304,6 @@ class EdgeService:
             self.run_steps(seq, k0, n, self._realtime_refs, pace)
         self.flush_log(steps)
         self.t.put(harness.edge_summary_key(self.fleet, self.uav), self.summary().encode())
-
-    def _wait_start(self, stop: threading.Event) -> harness.RealtimeStart | None:
-        while not stop.is_set():
-            with self._cond:
-                if self._start is not None:
-                    return self._start
-                self._cond.wait(0.2)
-        return None
 
     def flush_log(self, end: int) -> None:
         """Send the flight log of steps ``[log_from, end)`` as one chunk (harness traffic)."""
@@ -373,11 +351,3 @@ class EdgeService:
         self.step_batch(tick)
         return True
 
-    def run_lockstep(self, stop: threading.Event) -> None:
-        """Follow the clock until the stop tick or ``stop``; publish the summary at the stop tick."""
-        follow_ticks(self._ticks, self.handle_tick, stop)
-
-    def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        self._token.undeclare()
