@@ -6,7 +6,7 @@
 - `CloudRecord` (``sim/cloud/record``): the cloud's per-step ``u``, targets, twin states and send
   mask for the batch, for the fleet's recorder (the twin side of the flight record).
 - the edge's flight log (``sim/edge/<id>/log``): its full per-step `StateBatch` for each batch,
-  while the control link (``uav/<id>/state``) carries only `telemetry_of` that batch;
+  while the control link (``uav/<id>/state``) carries only `telemetry` of that batch;
 - `EdgeSummary` (``sim/edge/<id>/summary``): an edge's totals at the end of a run (spikes, ops,
   weight updates, rejections) and its spike raster.
 
@@ -193,14 +193,17 @@ def flight_log_key(fleet: str, uav: int | str) -> str:
     return sim_key(fleet, "edge", str(uav), "log")
 
 
-def telemetry_of(batch: StateBatch) -> StateBatch:
-    """The control-link telemetry an edge sends once per batch: the batch's last step only (state
-    before and after it, its ``u_hat`` and spike count), with the batch's sequence number. The
-    cloud re-anchors its twin to the final row; the full per-step log goes to the harness."""
-    return StateBatch(uav=batch.uav, seq=batch.seq, step0=batch.step0 + batch.n - 1, n=1, p=batch.p[-2:],
-                      v=batch.v[-2:], u_hat=batch.u_hat[-1:], spikes=batch.spikes[-1:],
-                      weight_updates=batch.weight_updates, mode=batch.mode, ref_seq=batch.ref_seq,
-                      rejected=batch.rejected)
+def telemetry(uav: int, seq: int, step0: int, p: np.ndarray, v: np.ndarray, u_hat: np.ndarray, spikes: np.ndarray,
+              *, weight_updates: int, mode: str, ref_seq: int, rejected: int) -> StateBatch:
+    """The control-link telemetry an edge sends once per batch, from the batch's per-step arrays
+    (``p``, ``v``: n+1 rows; ``u_hat``, ``spikes``: n rows, the batch starting at ``step0``): its
+    last step only -- the state before and after it, its ``u_hat`` and spike count -- with the
+    batch's sequence number. The cloud re-anchors its twin to the final row; the full per-step log
+    goes to the harness. The sim and the edge service both build it here."""
+    end = step0 + len(u_hat)
+    return StateBatch(uav=uav, seq=seq, step0=end - 1, n=1, p=p[-2:], v=v[-2:], u_hat=u_hat[-1:],
+                      spikes=np.asarray(spikes[-1:], dtype=np.int64), weight_updates=weight_updates, mode=mode,
+                      ref_seq=ref_seq, rejected=rejected)
 
 
 # --------------------------------------------------------------------------- chaos fate notes

@@ -9,7 +9,7 @@ Per batch ``(k0, n)``:
 1. with twin sync, the cloud re-anchors each twin to the state its edge reported at step ``k0``;
 2. for each step ``k`` of the batch the cloud computes eq. 10, sends the scheduled references
    (encoded, to count the bytes) and advances its twin; each edge steps its SNN and plant;
-3. each edge reports its telemetry for the batch (`common.harness.telemetry_of`).
+3. each edge reports its telemetry for the batch (`common.harness.telemetry`).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import numpy as np
 from cloud_service.core import CloudCore
 from common import auth, protocol
 from common.clock import batch_plan
+from common.harness import telemetry
 from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario
 from edge_agent.agent import EdgeCore
@@ -123,12 +124,9 @@ def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | 
                                                         es.fired]))
         end = k0 + nb
         for i, edge in enumerate(edges):
-            # the telemetry the edge sends for this batch (common.harness.telemetry_of: its last step)
-            tele = protocol.StateBatch(
-                uav=i + 1, seq=int(state_seq[i]), step0=end - 1, n=1,
-                p=record.edge_p[end - 1:end + 1, i], v=record.edge_v[end - 1:end + 1, i],
-                u_hat=record.u_hat[end - 1:end, i], spikes=record.spikes[end - 1:end, i].astype(np.int64),
-                weight_updates=edge.snn.weight_updates, mode=edge.mode, ref_seq=int(last_ref_seq[i]), rejected=0)
+            tele = telemetry(i + 1, int(state_seq[i]), k0, record.edge_p[k0:end + 1, i], record.edge_v[k0:end + 1, i],
+                             record.u_hat[k0:end, i], record.spikes[k0:end, i], weight_updates=edge.snn.weight_updates,
+                             mode=edge.mode, ref_seq=int(last_ref_seq[i]), rejected=0)
             state_seq[i] += 1
             counters.state_msgs[i] += 1
             counters.state_bytes[i] += len(tele.encode())

@@ -262,10 +262,8 @@ class EdgeService(ServiceShell):
                 if note.fate != "delayed" or note.release_step < end:
                     self._fates.pop(note.seq, None)
         mode = max(modes, key=lambda m: MODE_CODES[m]) if modes else core.mode
-        # the control-link telemetry is the batch's last step (common.harness.telemetry_of), built directly
-        batch = StateBatch(uav=self.uav, seq=seq, step0=end - 1, n=1, p=p[-2:], v=v[-2:], u_hat=u_hat[-1:],
-                           spikes=spikes[-1:], weight_updates=core.snn.weight_updates, mode=mode,
-                           ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
+        batch = harness.telemetry(self.uav, seq, step0, p, v, u_hat, spikes, weight_updates=core.snn.weight_updates,
+                                  mode=mode, ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
         payload = batch.encode()
         with self._cond:
             self._tele[seq] = payload
