@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from chaos.experiment import ProcessFault
 from common import auth, harness, protocol
 from common.clock import batch_plan
 from common.protocol import DecodeStats
@@ -275,17 +276,6 @@ def python_argv(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
 
 
-@dataclass(frozen=True)
-class PlannedFault:
-    """A process fault the launcher applies once ``step`` steps are done: ``kill`` (SIGKILL),
-    ``pause`` (SIGSTOP), ``resume`` (SIGCONT) or ``restart`` (kill if running, start again) of
-    ``cloud``, ``router`` or ``edge:<id>``. (`chaos.experiment.ProcessFault` has the same fields.)"""
-
-    step: int
-    action: str
-    target: str
-
-
 def _newest(procs: ProcessGroup) -> list[ManagedProcess]:
     """The newest process of every name (a restarted process replaces its predecessor)."""
     newest: dict[str, ManagedProcess] = {}
@@ -328,7 +318,7 @@ def run_fleet(
     fleet: str = "default",
     on_batch: Callable[[int, FleetRecorder], None] | None = None,
     log_level: str = "WARNING",
-    process_faults: Sequence[PlannedFault] = (),
+    process_faults: Sequence[ProcessFault] = (),
     chaos_plan: Path | None = None,
     lease_ms: int = LEASE_MS,
     realtime: bool = False,
@@ -337,7 +327,9 @@ def run_fleet(
 ) -> SimResult:
     """Launch and run the whole fleet; returns the same result type as `deploy.sim.run_sim`.
 
-    ``process_faults`` are applied as the run reaches their step; ``chaos_plan`` (a chaos plan
+    ``process_faults`` (`chaos.experiment.ProcessFault`: ``kill`` = SIGKILL, ``pause`` = SIGSTOP,
+    ``resume`` = SIGCONT, ``restart`` = kill if running and start again) are applied as the run
+    reaches their step; ``chaos_plan`` (a chaos plan
     TOML) makes every service's transport a `chaos.link.ChaosTransport`. Membership follows
     liveliness: a dead edge is not waited for, a restarted one rejoins (from its checkpoint)."""
     protocol.validate_fleet(fleet)
@@ -496,7 +488,7 @@ def run_fleet(
 
 
 def _run_realtime(transport: ZenohTransport, rec: FleetRecorder, procs: ProcessGroup, argv: dict[str, list[str]],
-                  hosts: dict[str, str], scenario: Scenario, fleet: str, faults: list[PlannedFault], speed: float,
+                  hosts: dict[str, str], scenario: Scenario, fleet: str, faults: list[ProcessFault], speed: float,
                   on_batch: Callable[[int, FleetRecorder], None] | None) -> list[dict]:
     """Realtime: send the start signal, then watch the wall clock (progress, process faults) until
     every step's time has passed."""
@@ -519,7 +511,7 @@ def _run_realtime(transport: ZenohTransport, rec: FleetRecorder, procs: ProcessG
         time.sleep(min(0.1, max(0.005, epoch + (now_step + 1) * period - time.time())))
 
 
-def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], hosts: dict[str, str], fault: PlannedFault,
+def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], hosts: dict[str, str], fault: ProcessFault,
                         step: int) -> dict:
     """Apply one process fault now (to the process hosting the target); returns what was done."""
     name = hosts.get(fault.target)
