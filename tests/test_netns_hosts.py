@@ -242,7 +242,10 @@ def _launch(run_dir: Path, endpoint: str, hostmap: dict[str, str]) -> int:
             (run_dir / "stepping").touch()
 
     sc = load_builtin("flock6").with_steps(STEPS)
-    res = fleet_mod.run_fleet(sc, run_dir, connect=endpoint, on_batch=on_batch)
+    # Zenoh's default 10 s lease: a 1.5 s kernel partition plus TCP's retransmission back-off
+    # (up to ~3 s) must not make the cut edge look gone (the 2 s fleet default sometimes did, and
+    # the re-planned flight then differs from the sim)
+    res = fleet_mod.run_fleet(sc, run_dir, connect=endpoint, on_batch=on_batch, lease_ms=10_000)
     r = res.record
     np.savez(run_dir / "result.npz", edge_p=r.edge_p, edge_v=r.edge_v, u_hat=r.u_hat, twin_p=r.twin_p, u=r.u,
              spikes=r.spikes, ref_bytes=res.counters.ref_bytes)
