@@ -23,6 +23,7 @@ import pytest
 from common import protocol as P
 from common.transport import Inbox, ZenohTransport, free_loopback_port, zenoh_client_config
 from deploy.certs import make_kit, shipped_configs
+from tests import helpers
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,20 +46,10 @@ def wait_for(pred, timeout_s: float = 3.0) -> bool:
 
 
 def start_router(config: Path) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.router", "--config", str(config)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    line = proc.stdout.readline()
-    assert line.startswith("router ready"), line + proc.stdout.read()
-    return proc
+    return helpers.start_router("--config", str(config))
 
 
-def stop(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5)
+stop = helpers.stop_process
 
 
 @pytest.fixture(scope="module", params=["tls", "tcp"])

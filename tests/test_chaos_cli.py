@@ -4,9 +4,6 @@ inject/clear against chaos links on a real Zenoh router."""
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +16,7 @@ from chaos.matrix import matrix_markdown, matrix_row, write_matrix
 from common import protocol as P
 from common.transport import ZenohTransport, free_loopback_port
 from deploy.cli import app
+from tests import helpers
 
 runner = CliRunner()
 
@@ -66,18 +64,11 @@ def test_matrix_files(tmp_path: Path) -> None:
 def zenoh_router():
     """A router as its own process (``python -m deploy.router``), stopped with SIGTERM."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.router", "--listen", endpoint], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = helpers.start_router("--listen", endpoint)
     try:
-        assert proc.stdout is not None and "router ready" in proc.stdout.readline()
         yield endpoint
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        helpers.stop_process(proc, grace_s=10)
 
 
 @pytest.mark.integration

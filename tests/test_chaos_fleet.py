@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_fleet import _processes_mentioning
+from tests.helpers import processes_mentioning
 
 pytestmark = pytest.mark.integration
 
@@ -86,7 +86,7 @@ def test_fleet_survives_and_recovers(name, tmp_path):
     assert chaos["verdict"] == "held" and chaos["ok"] is True
     assert chaos["recovery"] and all(h["recovery_s"] is not None and h["recovery_s"] <= 3.0 for h in chaos["recovery"])
     assert all(chaos["checks"][i]["ok"] for i in range(len(chaos["checks"])))
-    assert not _processes_mentioning(str(tmp_path))
+    assert not processes_mentioning(str(tmp_path))
 
 
 def test_a_hypothesis_that_does_not_hold_exits_1(tmp_path):

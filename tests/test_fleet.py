@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,23 +13,9 @@ import pytest
 from common.scenario import load_builtin
 from deploy.fleet import FleetError, run_fleet
 from deploy.sim import run_sim
+from tests.helpers import processes_mentioning
 
 pytestmark = pytest.mark.integration
-
-
-def _processes_mentioning(text: str) -> list[str]:
-    """Command lines of live processes that mention ``text`` (to find orphans)."""
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if text in cmd:
-            found.append(cmd)
-    return found
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +48,7 @@ def test_fleet_matches_sim(fleet_and_sim):
 
 def test_fleet_leaves_no_process_and_writes_logs(fleet_and_sim):
     run_dir, _, _ = fleet_and_sim
-    assert not _processes_mentioning(str(run_dir))
+    assert not processes_mentioning(str(run_dir))
     logs = sorted(p.name for p in (run_dir / "logs").iterdir())
     assert logs == sorted(["router.log", "cloud.log"] + [f"edge{i}.log" for i in range(1, 7)])
 
@@ -90,7 +75,7 @@ def test_dead_edge_is_reported_with_name_and_status(short_flock, tmp_path):
             run_fleet(short_flock, tmp_path, on_batch=kill_edge)
     finally:
         fleet_mod.ProcessGroup.start = original
-    assert not _processes_mentioning(str(tmp_path))
+    assert not processes_mentioning(str(tmp_path))
 
 
 def test_cli_fleet_up_writes_fleet_report(tmp_path):
@@ -102,7 +87,7 @@ def test_cli_fleet_up_writes_fleet_report(tmp_path):
     assert report["mode"] == "fleet" and report["n_uavs"] == 15 and report["steps"] == 60
     assert all(u["ref_msgs"] == 50 + 2 for u in report["uavs"])  # 50 continuous, then steps 50 and 55
     assert report["fleet"]["safety_violations"] == 0
-    assert not _processes_mentioning(str(out))
+    assert not processes_mentioning(str(out))
 
 
 def test_realtime_fleet_flies_close_to_the_lockstep_reference(short_flock, tmp_path):
@@ -115,7 +100,7 @@ def test_realtime_fleet_flies_close_to_the_lockstep_reference(short_flock, tmp_p
     # wall-clock pacing (late references on a loaded machine) changes the numbers, not the flight
     assert np.max(np.abs(f.edge_p - s.edge_p)) < 0.5
     assert np.nanmax(np.linalg.norm(f.edge_p - f.twin_p, axis=2)) < 0.5
-    assert not _processes_mentioning(str(tmp_path))
+    assert not processes_mentioning(str(tmp_path))
 
 
 def test_agents_sharing_a_host_process_give_the_same_run(short_flock, fleet_and_sim, tmp_path):

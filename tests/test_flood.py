@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import faulthandler
 import random
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -38,6 +36,7 @@ from common.scenario import load_builtin
 from common.transport import ZenohTransport, free_loopback_port
 from deploy.fleet import run_fleet
 from deploy.sim import run_sim
+from tests import helpers
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,16 +54,9 @@ def _watchdog():
 @pytest.fixture
 def router():
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.router", "--listen", endpoint], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    assert proc.stdout.readline().startswith("router ready")
+    proc = helpers.start_router("--listen", endpoint)
     yield endpoint
-    proc.terminate()
-    try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5)
+    helpers.stop_process(proc)
 
 
 def _with(payload: bytes, **fields) -> bytes:

@@ -1,0 +1,47 @@
+"""Helpers the integration tests share: a router process, stopping processes, finding orphans."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def start_router(*args: str) -> subprocess.Popen:
+    """``python -m deploy.router ARGS`` (e.g. ``--listen tcp/127.0.0.1:PORT`` or ``--config FILE``),
+    returned once it printed ``router ready``."""
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.router", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    line = proc.stdout.readline()
+    if not line.startswith("router ready"):
+        stop_process(proc)
+        raise AssertionError(f"the router did not start: {line}{proc.stdout.read()}")
+    return proc
+
+
+def stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """SIGTERM, then SIGKILL after ``grace_s``; always reaped."""
+    proc.terminate()
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
+def processes_mentioning(text: str) -> list[str]:
+    """Command lines of live processes that mention ``text`` (to find orphans)."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd:
+            found.append(cmd)
+    return found
