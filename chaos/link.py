@@ -316,12 +316,16 @@ class ChaosTransport:
     # ------------------------------------------------------------------ clock and release
 
     def _on_tick_sample(self, key: str, payload: bytes) -> None:
-        try:
-            tick = protocol.decode_tick(payload)
-        except ProtocolError:
-            return
         if self.mode != "lockstep":
             return
+        try:
+            ticks = protocol.decode_ticks(payload)
+        except ProtocolError:
+            return
+        for tick in ticks:
+            self._on_tick(tick)
+
+    def _on_tick(self, tick: protocol.Tick) -> None:
         with self._lock:
             if self._closed or (tick.stop and self._stopped):
                 return

@@ -55,7 +55,7 @@ class CloudService(ServiceShell):
         self._alive: set[int] = set()
         self._record: list[tuple] = []  # batches not yet sent to the recorder
         # a chunk of the record stays well under the wire's 1 MiB payload limit (4 arrays of 3 floats per UAV)
-        self._chunk_steps = max(1, min(RECORD_CHUNK_STEPS, (512 * 1024) // (scenario.n_uavs * (4 * 3 * 8 + 1))))
+        self._chunk_steps = max(1, min(RECORD_CHUNK_STEPS, (512 * 1024) // (scenario.n_uavs * (4 * 3 * 8 + 1 + 4))))
         self._state_fates: dict[tuple[int, int], harness.FateNote] = {}
         self._last_tick = -1
         self._out: list[tuple[str, bytes]] = []
@@ -168,22 +168,35 @@ class CloudService(ServiceShell):
         twin_p = np.empty((n + 1, N, 3))
         twin_v = np.empty((n + 1, N, 3))
         sent = np.zeros((n, N), dtype=bool)
+        ref_bytes = np.zeros((n, N), dtype=np.int32)
         twin_p[0], twin_v[0] = core.twin.p, core.twin.v
         ref_steps: dict[int, list[int]] = {}
+        # paper / periodic schedules send only at fixed steps and a batch never runs past the next
+        # one (common.clock.batch_plan), so only step0 can carry references: the manifest goes out
+        # right after them and the edges step while the cloud computes the rest of the batch (the
+        # twin's prediction and the record), off the critical path
+        early = sc.schedule.kind in ("paper", "periodic")
         for j in range(n):
             k = tick.step0 + j
             cs = core.step(k)
             u[j], targets[j], sent[j] = cs.u, cs.targets, cs.send
             twin_p[j + 1], twin_v[j + 1] = core.twin.p, core.twin.v
             for i in np.flatnonzero(cs.send):
+                if early and j > 0:  # cannot happen (batch_plan); never send what the manifest did not list
+                    log.error("tick %d: a reference at step %d inside a fixed-schedule batch; not sent", tick.seq, k)
+                    sent[j, i] = False
+                    continue
                 ref = Reference(uav=int(i) + 1, step=k, seq=core.take_ref_seq(int(i)), u=cs.u[i], sender=self.sender)
                 if self.fleet_key is not None:
                     ref = auth.sign(ref, self.fleet_key)
-                self._put(protocol.ref_key(self.fleet, int(i) + 1), ref.encode())
+                payload = ref.encode()
+                ref_bytes[j, i] = len(payload)
+                self._put(protocol.ref_key(self.fleet, int(i) + 1), payload)
                 ref_steps.setdefault(int(i) + 1, []).append(k)
-        self._put(harness.manifest_key(self.fleet),
-                  harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=n, ref_steps=ref_steps).encode())
-        self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent))
+            if j == (0 if early else n - 1):
+                self._put(harness.manifest_key(self.fleet),
+                          harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=n, ref_steps=ref_steps).encode())
+        self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent, ref_bytes))
         if sum(r[2] for r in self._record) >= self._chunk_steps:
             self.flush_record()
 
@@ -198,7 +211,7 @@ class CloudService(ServiceShell):
             # each batch's row 0 is its re-anchored start state, as in the sim's record
             twin_p=np.concatenate([p[5][:-1] for p in parts] + [parts[-1][5][-1:]]),
             twin_v=np.concatenate([p[6][:-1] for p in parts] + [parts[-1][6][-1:]]),
-            sent=np.concatenate([p[7] for p in parts]))
+            sent=np.concatenate([p[7] for p in parts]), ref_bytes=np.concatenate([p[8] for p in parts]))
         self.t.put(harness.cloud_record_key(self.fleet), rec.encode())
 
     def run_realtime(self, stop: threading.Event) -> None:
@@ -229,13 +242,16 @@ class CloudService(ServiceShell):
             self._out = []
             p_before, v_before = core.twin.p.copy(), core.twin.v.copy()
             cs = core.step(k)
+            ref_bytes = np.zeros((1, sc.n_uavs), dtype=np.int32)
             for i in np.flatnonzero(cs.send):
                 ref = Reference(uav=int(i) + 1, step=k, seq=core.take_ref_seq(int(i)), u=cs.u[i], sender=self.sender)
                 if self.fleet_key is not None:
                     ref = auth.sign(ref, self.fleet_key)
-                self._put(protocol.ref_key(self.fleet, int(i) + 1), ref.encode())
+                payload = ref.encode()
+                ref_bytes[0, i] = len(payload)
+                self._put(protocol.ref_key(self.fleet, int(i) + 1), payload)
             self._record.append((k, k, 1, cs.u[None], cs.targets[None], np.stack([p_before, core.twin.p]),
-                                 np.stack([v_before, core.twin.v]), cs.send[None]))
+                                 np.stack([v_before, core.twin.v]), cs.send[None], ref_bytes))
             if len(self._record) >= self._chunk_steps:
                 self.flush_record()
         self.flush_record()

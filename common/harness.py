@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from common.protocol import (
+    MAX_PAYLOAD_BYTES,
     MAX_UAV,
     SCHEMA_VERSION,
     ProtocolError,
@@ -100,7 +101,9 @@ def decode_manifest(payload: bytes) -> CloudManifest:
 class CloudRecord(_Message):
     """The cloud's side of the flight record for one batch of ``n`` steps and ``uavs`` UAVs.
     ``twin_p``/``twin_v`` (n+1, uavs, 3): row 0 after re-anchoring at ``step0``, row j after step
-    ``step0 + j - 1``; ``u``, ``targets`` (n, uavs, 3); ``sent`` (n, uavs) bool."""
+    ``step0 + j - 1``; ``u``, ``targets`` (n, uavs, 3); ``sent`` (n, uavs) bool; ``ref_bytes``
+    (n, uavs) the payload size of each reference sent (0: none) -- the recorder counts the
+    control link's cloud -> edge traffic from it rather than subscribing to every reference."""
 
     tick_seq: int
     step0: int
@@ -111,8 +114,10 @@ class CloudRecord(_Message):
     twin_p: np.ndarray
     twin_v: np.ndarray
     sent: np.ndarray
+    ref_bytes: np.ndarray | None = None  # None: (n, uavs) zeros
 
     def encode(self) -> bytes:
+        ref_bytes = np.zeros(np.shape(self.sent), _I4) if self.ref_bytes is None else self.ref_bytes
         return _pack({
             "v": SCHEMA_VERSION, "k": "cloud_record", "tick_seq": self.tick_seq, "step0": self.step0, "n": self.n,
             "uavs": self.uavs, "u": np.ascontiguousarray(self.u, _F8).tobytes(),
@@ -120,12 +125,13 @@ class CloudRecord(_Message):
             "twin_p": np.ascontiguousarray(self.twin_p, _F8).tobytes(),
             "twin_v": np.ascontiguousarray(self.twin_v, _F8).tobytes(),
             "sent": np.ascontiguousarray(self.sent, _U1).tobytes(),
+            "ref_bytes": np.ascontiguousarray(ref_bytes, _I4).tobytes(),
         })
 
 
 def decode_cloud_record(payload: bytes) -> CloudRecord:
     m = _unpack(payload, "cloud_record", ("tick_seq", "step0", "n", "uavs", "u", "targets", "twin_p", "twin_v",
-                                          "sent"))
+                                          "sent", "ref_bytes"))
     n = _int("n", m["n"], 0, MAX_STEPS_PER_BATCH)
     uavs = _int("uavs", m["uavs"], 1, MAX_UAV)
     return CloudRecord(
@@ -135,7 +141,14 @@ def decode_cloud_record(payload: bytes) -> CloudRecord:
         twin_p=_bin("twin_p", m["twin_p"], _F8, (n + 1) * uavs * 3).reshape(n + 1, uavs, 3),
         twin_v=_bin("twin_v", m["twin_v"], _F8, (n + 1) * uavs * 3).reshape(n + 1, uavs, 3),
         sent=_bin("sent", m["sent"], _U1, n * uavs).reshape(n, uavs).astype(bool),
+        ref_bytes=_ref_bytes(_bin("ref_bytes", m["ref_bytes"], _I4, n * uavs).reshape(n, uavs)),
     )
+
+
+def _ref_bytes(a: np.ndarray) -> np.ndarray:
+    if a.size and (a.min() < 0 or a.max() > MAX_PAYLOAD_BYTES):
+        raise ProtocolError(f"entries must be in [0, {MAX_PAYLOAD_BYTES}]", "ref_bytes")
+    return a
 
 
 @dataclass(frozen=True, eq=False)

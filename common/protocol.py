@@ -198,6 +198,8 @@ def key_intersects(a: str, b: str) -> bool:
 
 
 def _int(field: str, x: Any, lo: int, hi: int = MAX_INT) -> int:
+    if type(x) is int and lo <= x <= hi:  # fast path (the common case): a plain int in range
+        return x
     if isinstance(x, bool | np.bool_) or not isinstance(x, int | np.integer):
         raise ProtocolError(f"must be an integer (got {type(x).__name__})", field)
     x = int(x)
@@ -282,6 +284,11 @@ def _unpack(payload: Any, kind: str, required: tuple[str, ...], optional: tuple[
         obj = msgpack.unpackb(payload, raw=False, strict_map_key=False, use_list=True)
     except Exception as e:  # msgpack raises many types (ExtraData, FormatError, TypeError, ...)
         raise ProtocolError(f"not valid msgpack ({type(e).__name__})") from None
+    return _check_map(obj, kind, required, optional)
+
+
+def _check_map(obj: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
+    """``obj`` must be a map of ``kind`` (schema version, kind) with exactly the given fields."""
     if not isinstance(obj, dict):
         raise ProtocolError(f"not a msgpack map (got {type(obj).__name__})")
     if "v" not in obj:
@@ -529,6 +536,9 @@ def _need(field: str, x: Any) -> Mapping[int, int]:
         raise ProtocolError(f"must be a map uav -> seq (got {type(x).__name__})", field)
     out = {}
     for k, s in x.items():
+        if type(k) is int and type(s) is int and 1 <= k <= MAX_UAV and -1 <= s <= MAX_INT:
+            out[k] = s  # fast path; the checks below give the precise error
+            continue
         out[_int(f"{field}.key", k, 1, MAX_UAV)] = _int(f"{field}[{k}]", s, -1)
     return MappingProxyType(dict(sorted(out.items())))
 
@@ -571,30 +581,96 @@ class Tick(_Message):
             raise ProtocolError(f"must be a list of UAV ids (got {type(self.active).__name__})", "active")
         _set(self, "active", tuple(sorted({_int("active", u, 1, MAX_UAV) for u in self.active})))
 
+    def _map(self) -> dict:
+        return {
+            "v": SCHEMA_VERSION,
+            "k": "tick",
+            "seq": self.seq,
+            "step0": self.step0,
+            "n": self.n,
+            "need_refs": dict(self.need_refs),
+            "need_states": dict(self.need_states),
+            "stop": self.stop,
+            "active": list(self.active),
+            "cloud_up": self.cloud_up,
+        }
+
     def encode(self) -> bytes:
-        return _pack(
-            {
-                "v": SCHEMA_VERSION,
-                "k": "tick",
-                "seq": self.seq,
-                "step0": self.step0,
-                "n": self.n,
-                "need_refs": dict(self.need_refs),
-                "need_states": dict(self.need_states),
-                "stop": self.stop,
-                "active": list(self.active),
-                "cloud_up": self.cloud_up,
-            }
-        )
+        return _pack(self._map())
 
 
-def decode_tick(payload: bytes) -> Tick:
-    """Decode a `Tick`."""
-    m = _unpack(payload, "tick", ("seq", "step0", "n", "need_refs", "need_states", "stop"), ("active", "cloud_up"))
+_TICK_REQUIRED = ("seq", "step0", "n", "need_refs", "need_states", "stop")
+_TICK_OPTIONAL = ("active", "cloud_up")
+
+
+def _tick_of(m: dict) -> Tick:
     return Tick(
         seq=m["seq"], step0=m["step0"], n=m["n"], need_refs=m["need_refs"], need_states=m["need_states"],
         stop=m["stop"], active=m.get("active", ()), cloud_up=m.get("cloud_up", True),
     )
+
+
+def decode_tick(payload: bytes) -> Tick:
+    """Decode a `Tick`."""
+    return _tick_of(_unpack(payload, "tick", _TICK_REQUIRED, _TICK_OPTIONAL))
+
+
+MAX_TICKS_PER_BUNDLE = 64
+
+
+@dataclass(frozen=True, eq=False)
+class TickBundle(_Message):
+    """Consecutive lockstep ticks in one message (key ``sim/tick``, kind ``"ticks"``).
+
+    The clock issues ticks ahead of the fleet; sending a few at once costs every service one
+    delivery instead of one per tick (a delivery through the router is most of a batch's cost on a
+    small machine). ``ticks`` hold consecutive seqs; a stop tick, if any, is the last."""
+
+    ticks: tuple[Tick, ...]
+
+    def __post_init__(self) -> None:
+        ticks = tuple(self.ticks)
+        if not 1 <= len(ticks) <= MAX_TICKS_PER_BUNDLE or not all(isinstance(t, Tick) for t in ticks):
+            raise ProtocolError(f"must hold 1..{MAX_TICKS_PER_BUNDLE} ticks", "ticks")
+        if any(b.seq != a.seq + 1 for a, b in zip(ticks, ticks[1:], strict=False)):
+            raise ProtocolError("tick seqs must be consecutive", "ticks")
+        if any(t.stop for t in ticks[:-1]):
+            raise ProtocolError("only the last tick may be the stop tick", "ticks")
+        _set(self, "ticks", ticks)
+
+    def encode(self) -> bytes:
+        return _pack({"v": SCHEMA_VERSION, "k": "ticks", "ticks": [t._map() for t in self.ticks]})
+
+
+def decode_ticks(payload: bytes) -> tuple[Tick, ...]:
+    """Decode what the clock puts on ``sim/tick``: one `Tick` or a `TickBundle`, as a tuple of ticks.
+
+    Memoised on the payload (ticks are immutable): a service and its chaos link both read every
+    tick delivery, and decode it once."""
+    if not isinstance(payload, bytes):
+        raise ProtocolError(f"must be bytes (got {type(payload).__name__})")
+    return _decode_ticks_memo(payload)
+
+
+@lru_cache(maxsize=8)
+def _decode_ticks_memo(payload: bytes) -> tuple[Tick, ...]:
+    if peek_kind(payload) != "ticks":
+        return (decode_tick(payload),)
+    return decode_tick_bundle(payload).ticks
+
+
+def decode_tick_bundle(payload: bytes) -> TickBundle:
+    """Decode a `TickBundle`."""
+    m = _unpack(payload, "ticks", ("ticks",))
+    raw = m["ticks"]
+    if not isinstance(raw, list) or not 1 <= len(raw) <= MAX_TICKS_PER_BUNDLE:
+        raise ProtocolError(f"must be a list of 1..{MAX_TICKS_PER_BUNDLE} ticks", "ticks")
+    ticks = []
+    for i, t in enumerate(raw):
+        if not isinstance(t, dict):
+            raise ProtocolError("must be a tick map", f"ticks[{i}]")
+        ticks.append(_tick_of(_check_map(t, "tick", _TICK_REQUIRED, _TICK_OPTIONAL)))
+    return TickBundle(tuple(ticks))
 
 
 @dataclass(frozen=True, eq=False)
@@ -618,11 +694,12 @@ def decode_ack(payload: bytes) -> Ack:
     return Ack(name=m["name"], tick_seq=m["tick_seq"])
 
 
-Message = Reference | StateBatch | Tick | Ack
+Message = Reference | StateBatch | Tick | TickBundle | Ack
 _DECODERS: dict[str, Callable[[bytes], Any]] = {
     "ref": decode_reference,
     "state": decode_state,
     "tick": decode_tick,
+    "ticks": decode_tick_bundle,
     "ack": decode_ack,
 }
 

@@ -30,8 +30,8 @@ class ServiceShell:
         self._token: Token | None = None
 
     def _on_tick(self, key: str, payload: bytes) -> None:
-        tick = self.stats.decode(protocol.decode_tick, payload)
-        if tick is not None:
+        ticks = self.stats.decode(protocol.decode_ticks, payload)  # one tick or a bundle
+        for tick in ticks or ():
             self._ticks.put(tick)
 
     def _on_start(self, key: str, payload: bytes) -> None:

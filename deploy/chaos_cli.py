@@ -88,10 +88,10 @@ def _last_tick_end(transport: Any, fleet: str, wait_s: float) -> int | None:
 
     def on_tick(key: str, payload: bytes) -> None:
         try:
-            t = protocol.decode_tick(payload)
+            ticks = protocol.decode_ticks(payload)
         except protocol.ProtocolError:
             return
-        seen.append(t.step0 + t.n)
+        seen.extend(t.step0 + t.n for t in ticks)
 
     sub = transport.subscribe(protocol.tick_key(fleet), on_tick)
     deadline = time.monotonic() + wait_s

@@ -7,9 +7,11 @@ fork), waits for their liveliness tokens, then acts as the lockstep clock and th
   ``j-1`` of every edge, which the cloud must hold before it re-anchors its twins, and an edge
   steps tick ``j`` only with the cloud's manifest of tick ``j``; so the clock may run up to
   ``TICK_WINDOW`` ticks ahead of the slowest edge without changing a single number;
-- recorder: subscribes to the control link (``uav/*/ref``, ``uav/*/state``) to count messages and
-  payload bytes, and to the edges' flight logs and the cloud's record, and fills the same
-  `FlightRecord` the sim fills.
+- recorder: subscribes to the edges' telemetry (``uav/*/state``: counted in messages and payload
+  bytes, and the clock's progress), to their flight logs and to the cloud's record, and fills the
+  same `FlightRecord` the sim fills. References (cloud -> edge) are counted from the cloud's record,
+  which carries each reference's payload size: a subscription to every reference would cost the
+  fleet one more delivery per UAV and batch (about 15 % of the stepping time of flock6).
 
 At the end (success, failure or Ctrl-C) every process it started is stopped (SIGTERM, then
 SIGKILL) and waited for; their logs are in ``<run>/logs``. A process that dies is reported with its
@@ -45,7 +47,8 @@ from deploy.sim import LinkCounters, SimResult
 
 START_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
-TICK_WINDOW = 8  # ticks the clock may send ahead of the slowest edge
+TICK_WINDOW = 8  # ticks the clock sends ahead of the slowest edge (at least)
+TICK_BUNDLE = 4  # ticks per message on sim/tick (each service gets one delivery per bundle)
 RESEND_S = 5.0  # a tick not done after this long is sent again (answered from the services' caches);
 # after a router restart the outstanding ticks are re-sent at once (messages in flight were lost)
 LEASE_MS = 2000  # Zenoh lease of every session: a frozen (SIGSTOP) process is seen gone after ~2 s
@@ -158,7 +161,6 @@ class FleetRecorder:
         self.subs = [
             transport.subscribe(protocol.states_wildcard(fleet), self._on_state),
             transport.subscribe(harness.flight_log_key(fleet, "*"), self._on_log),
-            transport.subscribe(protocol.refs_wildcard(fleet), self._on_ref),
             transport.subscribe(harness.cloud_record_key(fleet), self._on_cloud_record),
             transport.subscribe(harness.edge_summary_key(fleet, "*"), self._on_summary),
             transport.subscribe(harness.fate_key(fleet), self._on_fate),
@@ -170,13 +172,6 @@ class FleetRecorder:
         with self.cond:
             (self.alive.add if alive else self.alive.discard)(key)
             self.cond.notify_all()
-
-    def _on_ref(self, key: str, payload: bytes) -> None:
-        uav = protocol.uav_id_from_key(key)
-        if uav is not None and 1 <= uav <= self.scenario.n_uavs:
-            with self.cond:
-                self.counters.ref_msgs[uav - 1] += 1
-                self.counters.ref_bytes[uav - 1] += len(payload)
 
     def _on_state(self, key: str, payload: bytes) -> None:
         """Control-link telemetry: counted, and its seq marks the edge's batch done (the flight data
@@ -217,6 +212,9 @@ class FleetRecorder:
             rec.twin_p[k0:k0 + n + 1] = c.twin_p
             rec.twin_v[k0:k0 + n + 1] = c.twin_v
             rec.ref_sent[k0:k0 + n] = c.sent
+            if c.ref_bytes is not None:  # cloud -> edge traffic, counted from what the cloud sent
+                self.counters.ref_msgs += (c.ref_bytes > 0).sum(axis=0)
+                self.counters.ref_bytes += c.ref_bytes.sum(axis=0, dtype=np.int64)
             self.cloud_steps += n
             self.cond.notify_all()
 
@@ -393,22 +391,31 @@ def run_fleet(
             batches: list[tuple[int, int]] = []
         else:
             batches = batch_plan(scenario.schedule, scenario.steps)
-            ticks: list[bytes] = []
+            ticks: list[protocol.Tick] = []
             members_of: list[list[int]] = []
+
+            def send_ticks(first: int) -> None:
+                """(Re-)send the issued ticks from ``first`` on, in bundles."""
+                for b in range(first, len(ticks), TICK_BUNDLE):
+                    bundle = protocol.TickBundle(tuple(ticks[b:b + TICK_BUNDLE]))
+                    transport.put(protocol.tick_key(fleet), bundle.encode())
+
             for j, (k0, n) in enumerate(batches):
-                # ticks run ahead of the fleet by a window: the services' explicit waits (the cloud on
-                # the telemetry a tick names, an edge on the cloud's manifest) keep the run
-                # deterministic, and the clock is off the critical path
-                while len(ticks) < len(batches) and len(ticks) < j + TICK_WINDOW:
-                    seq = len(ticks)
-                    s0, sn = batches[seq]
-                    members, cloud_up = _members(rec, fleet, ids)
-                    before = set(members_of[seq - 1]) if seq > 0 else set()
-                    need = {u: seq - 1 for u in members if u in before}
-                    ticks.append(protocol.Tick(seq=seq, step0=s0, n=sn, need_states=need, active=tuple(members),
-                                               cloud_up=cloud_up).encode())
-                    members_of.append(members)
-                    transport.put(protocol.tick_key(fleet), ticks[seq])
+                # ticks run ahead of the fleet by a window, a bundle at a time: the services' explicit
+                # waits (the cloud on the telemetry a tick names, an edge on the cloud's manifest) keep
+                # the run deterministic, and the clock is off the critical path
+                if len(ticks) < len(batches) and len(ticks) < j + TICK_WINDOW:
+                    first = len(ticks)
+                    members, cloud_up = _members(rec, fleet, ids)  # one liveliness view per bundle
+                    while len(ticks) < min(len(batches), first + TICK_BUNDLE):
+                        seq = len(ticks)
+                        s0, sn = batches[seq]
+                        before = set(members_of[seq - 1]) if seq > 0 else set()
+                        need = {u: seq - 1 for u in members if u in before}
+                        ticks.append(protocol.Tick(seq=seq, step0=s0, n=sn, need_states=need, active=tuple(members),
+                                                   cloud_up=cloud_up))
+                        members_of.append(members)
+                    send_ticks(first)
 
                 def done(j: int = j) -> bool:
                     with rec.cond:
@@ -425,8 +432,7 @@ def run_fleet(
                         if "timed out" not in str(exc) or waited >= STEP_TIMEOUT_S:
                             raise FleetError(f"{exc} (steps {k0}..{k0 + n - 1}, waited {waited:g} s)") from None
                         waited += RESEND_S
-                        for payload in ticks[j:]:
-                            transport.put(protocol.tick_key(fleet), payload)
+                        send_ticks(j)
                 recorder.steps_done = k0 + n
                 while faults and faults[0].step <= k0 + n:
                     fault = faults.pop(0)
@@ -437,8 +443,7 @@ def run_fleet(
                         recorder.wait(lambda back=back: back <= rec.alive, START_TIMEOUT_S, procs,
                                       f"{fault.target} to come back after {fault.action}")
                     if fault.target == "router" and fault.action == "restart":
-                        for payload in ticks[j + 1:]:
-                            transport.put(protocol.tick_key(fleet), payload)
+                        send_ticks(j + 1)
                 if on_batch is not None:
                     on_batch(k0 + n, recorder)
         procs.stopping = True
