@@ -15,18 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.clock import is_fixed_send_step  # noqa: F401 (re-exported: the schedule's fixed steps)
 from common.scenario import Schedule
-
-
-def is_fixed_send_step(schedule: Schedule, step: int) -> bool:
-    """For ``paper`` and ``periodic``: whether ``step`` carries a reference for every UAV."""
-    if schedule.kind == "paper":
-        if step < schedule.continuous_steps:
-            return True
-        return (step - schedule.continuous_steps) % schedule.period == 0
-    if schedule.kind == "periodic":
-        return step % schedule.period == 0
-    raise ValueError(f"schedule {schedule.kind!r} has no fixed send steps")
 
 
 class ReferenceSchedule:

@@ -29,6 +29,7 @@ import numpy as np
 
 from cloud_service.core import CloudCore
 from common import auth, harness, protocol
+from common.clock import is_fixed_send_step
 from common.protocol import Reference, StateBatch
 from common.scenario import Scenario, dumps
 from common.shell import ServiceShell
@@ -175,7 +176,7 @@ class CloudService(ServiceShell):
         # one (common.clock.batch_plan), so only step0 can carry references: the manifest goes out
         # right after them and the edges step while the cloud computes the rest of the batch (the
         # twin's prediction and the record), off the critical path
-        early = sc.schedule.kind in ("paper", "periodic")
+        early = sc.schedule.kind in ("paper", "periodic") and is_fixed_send_step(sc.schedule, tick.step0)
         for j in range(n):
             k = tick.step0 + j
             cs = core.step(k)
@@ -194,11 +195,28 @@ class CloudService(ServiceShell):
                 self._put(protocol.ref_key(self.fleet, int(i) + 1), payload)
                 ref_steps.setdefault(int(i) + 1, []).append(k)
             if j == (0 if early else n - 1):
-                self._put(harness.manifest_key(self.fleet),
-                          harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=n, ref_steps=ref_steps).encode())
+                self._publish_manifests(tick, members, ref_steps, early)
         self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent, ref_bytes))
         if sum(r[2] for r in self._record) >= self._chunk_steps:
             self.flush_record()
+
+    def _publish_manifests(self, tick: protocol.Tick, members: set[int], ref_steps: dict[int, list[int]],
+                           early: bool) -> None:
+        """Tell every edge of the tick which of its steps carry a reference.
+
+        A fixed schedule (``early``) sends every controlled UAV exactly one reference, at step0:
+        that reference settles the edge's wait, so only the UAVs without one get their manifest
+        (``sim/edge/<id>/batch``); an event schedule sends every member its manifest. The whole
+        manifest also goes on ``sim/cloud/batch``: it marks the end of the cloud's batch for its
+        chaos link (delayed messages are released on the sender's progress) and for observers."""
+        for uav in sorted(members):
+            if early and uav in ref_steps:
+                continue
+            mine = {uav: ref_steps[uav]} if uav in ref_steps else {}
+            self._put(harness.edge_manifest_key(self.fleet, uav),
+                      harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=tick.n, ref_steps=mine).encode())
+        self._put(harness.manifest_key(self.fleet),
+                  harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=tick.n, ref_steps=ref_steps).encode())
 
     def flush_record(self) -> None:
         """Send the buffered per-step record (contiguous batches) as one `CloudRecord` chunk."""

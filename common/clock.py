@@ -24,6 +24,17 @@ from common.protocol import Tick
 from common.scenario import Schedule
 
 
+def is_fixed_send_step(schedule: Schedule, step: int) -> bool:
+    """For ``paper`` and ``periodic``: whether ``step`` carries a reference for every UAV."""
+    if schedule.kind == "paper":
+        if step < schedule.continuous_steps:
+            return True
+        return (step - schedule.continuous_steps) % schedule.period == 0
+    if schedule.kind == "periodic":
+        return step % schedule.period == 0
+    raise ValueError(f"schedule {schedule.kind!r} has no fixed send steps")
+
+
 def batch_plan(schedule: Schedule, steps: int, max_batch: int | None = None) -> list[tuple[int, int]]:
     """List of ``(step0, n)`` batches covering steps ``0 .. steps-1`` in order."""
     limit = max_batch or schedule.period

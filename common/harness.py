@@ -48,6 +48,14 @@ def manifest_key(fleet: str) -> str:
     return sim_key(fleet, "cloud", "batch")
 
 
+def edge_manifest_key(fleet: str, uav: int | str) -> str:
+    """Harness key of the cloud's manifest for one edge (``sim/edge/<id>/batch``): sent for a tick
+    only when its references alone do not settle it (see `cloud_service.service`)."""
+    from common.protocol import sim_key
+
+    return sim_key(fleet, "edge", str(uav), "batch")
+
+
 def cloud_record_key(fleet: str) -> str:
     from common.protocol import sim_key
 

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from common.files import write_atomic
 from common.scenario import Scenario
@@ -110,9 +109,17 @@ def min_separation_series(p: np.ndarray) -> np.ndarray:
             pk = pk[np.all(np.isfinite(pk), axis=1)]
             if len(pk) < 2:
                 continue
-        d, _ = cKDTree(pk).query(pk, k=2)
+        d, _ = _kdtree(pk).query(pk, k=2)
         out[k] = float(d[:, 1].min())
     return out
+
+
+def _kdtree(points: np.ndarray):  # noqa: ANN202 - scipy's cKDTree
+    """A k-d tree of ``points``; scipy is imported here, not at module load (an edge process that
+    imports this module for its mode codes would pay ~0.4 s of start-up for it)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points)
 
 
 def violating_pairs(p: np.ndarray, r_s: float) -> int:
@@ -121,7 +128,7 @@ def violating_pairs(p: np.ndarray, r_s: float) -> int:
     for k in range(p.shape[0]):
         pk = p[k]
         if np.all(np.isfinite(pk)):
-            pairs |= cKDTree(pk).query_pairs(r_s)
+            pairs |= _kdtree(pk).query_pairs(r_s)
     return len(pairs)
 
 

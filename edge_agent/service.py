@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from common import auth, harness, protocol
-from common.clock import batch_plan
+from common.clock import batch_plan, is_fixed_send_step
 from common.protocol import Reference, StateBatch
 from common.records import MODE_CODES
 from common.scenario import Scenario
@@ -70,6 +70,7 @@ class EdgeService(ServiceShell):
         self._fates: dict[int, harness.FateNote] = {}  # ref seq -> fate note
         self._fate_steps: dict[int, harness.FateNote] = {}  # ref step -> fate note
         self._manifests: dict[int, harness.CloudManifest] = {}
+        self._fixed = scenario.schedule.kind in ("paper", "periodic")  # references only at fixed steps
         self._cloud_gone = False  # set when the cloud's token vanishes (not before it was first seen)
         self._last_ref_seq = -1
         self._last_tick = -1
@@ -95,7 +96,7 @@ class EdgeService(ServiceShell):
         self._subs = [
             transport.subscribe(protocol.ref_key(fleet, uav_id), self._on_ref),
             transport.subscribe(protocol.tick_key(fleet), self._on_tick),
-            transport.subscribe(harness.manifest_key(fleet), self._on_manifest),
+            transport.subscribe(harness.edge_manifest_key(fleet, uav_id), self._on_manifest),
             transport.subscribe(harness.fate_key(fleet), self._on_fate),
             transport.subscribe(harness.start_key(fleet), self._on_start),
             transport.watch_liveliness(protocol.cloud_alive_key(fleet), self._on_cloud),
@@ -185,14 +186,23 @@ class EdgeService(ServiceShell):
         return step in self._refs or step in self._fate_steps or step in self._refused_steps
 
     def step_batch(self, tick: protocol.Tick) -> StateBatch:
-        """Step the tick's batch with the references the cloud announced, publish telemetry."""
+        """Step the tick's batch with the references the cloud announced, publish telemetry.
+
+        The tick's references are known from the cloud's manifest for this edge, or -- with a fixed
+        schedule, whose batches carry references only at step0 -- from the step0 reference itself
+        (or its fate note): the cloud sends the manifest only to the UAVs it sent none."""
         step0, n = tick.step0, tick.n
         wanted: tuple[int, ...] = ()
         if tick.cloud_up:
-            manifest_ok = self._wait(lambda: tick.seq in self._manifests, WAIT_S, f"the manifest of tick {tick.seq}")
+            fixed = self._fixed and is_fixed_send_step(self.scenario.schedule, step0)
+            manifest_ok = self._wait(lambda: tick.seq in self._manifests or (fixed and self._ref_settled(step0)),
+                                     WAIT_S, f"the references of tick {tick.seq}")
             with self._cond:
                 manifest = self._manifests.pop(tick.seq, None)
-            wanted = manifest.ref_steps.get(self.uav, ()) if manifest else ()
+                settled = fixed and self._ref_settled(step0)
+                for old in [s for s in self._manifests if s < tick.seq]:
+                    del self._manifests[old]
+            wanted = manifest.ref_steps.get(self.uav, ()) if manifest else ((step0,) if settled else ())
             if wanted:
                 self._wait(lambda: all(self._ref_settled(s) for s in wanted), WAIT_S,
                            f"references for steps {list(wanted)}")

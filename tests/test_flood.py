@@ -156,7 +156,8 @@ class Flood:
 
     def _run(self) -> None:
         r = self.rng
-        garbage_keys = [P.tick_key(FLEET), harness.manifest_key(FLEET), harness.cloud_record_key(FLEET),
+        garbage_keys = [P.tick_key(FLEET), harness.manifest_key(FLEET), harness.edge_manifest_key(FLEET, 1),
+                        harness.cloud_record_key(FLEET),
                         harness.flight_log_key(FLEET, 1), harness.edge_summary_key(FLEET, 2), harness.fate_key(FLEET),
                         P.scenario_key(FLEET), P.chaos_key(FLEET, "cmd")]
         i = 0
@@ -176,7 +177,8 @@ class Flood:
                 kind, payload = self._hostile_state(uav)
                 self.put(f"state/{kind}", P.state_key(FLEET, uav), payload)
             elif self.manifests and len(self.manifests) > 3 and r.random() < 0.5:
-                self.put("manifest/old_replay", harness.manifest_key(FLEET), self.manifests[0])
+                key = harness.manifest_key(FLEET) if r.random() < 0.5 else harness.edge_manifest_key(FLEET, uav)
+                self.put("manifest/old_replay", key, self.manifests[0])
             else:
                 self.put("scenario/get", P.scenario_key(FLEET), self.garbage())
                 if i % 60 == 5:
@@ -219,9 +221,11 @@ def test_flood_leaves_flight_identical_and_is_counted(router, tmp_path):
     for name in ("edge_p", "edge_v", "u_hat", "twin_p", "twin_v", "u"):
         np.testing.assert_allclose(getattr(f, name), getattr(s, name), rtol=0, atol=1e-12, err_msg=name)
     assert np.array_equal(f.spikes, s.spikes) and np.array_equal(f.mode, s.mode)
-    # control-link counters = clean run + the part of the flood on those keys that came before the recorder closed
+    # control-link counters: references are counted from what the cloud sent (its record), so the
+    # flood does not change them; telemetry = clean run + the part of the flood on those keys that
+    # came before the recorder closed
     c, k = result.counters, clean.counters
-    assert (k.ref_msgs <= c.ref_msgs).all() and (c.ref_msgs <= k.ref_msgs + flood.ref_msgs).all()
+    assert np.array_equal(c.ref_msgs, k.ref_msgs) and np.array_equal(c.ref_bytes, k.ref_bytes)
     assert (k.state_msgs <= c.state_msgs).all() and (c.state_msgs <= k.state_msgs + flood.state_msgs).all()
     # every hostile reference that reached an edge is rejected and counted there
     sums = holder["recorder"].summaries
