@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import logging
 import os
 import shutil
 import signal
@@ -44,6 +45,8 @@ from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario, dumps
 from common.transport import ZenohTransport, free_loopback_port
 from deploy.sim import LinkCounters, SimResult
+
+log = logging.getLogger("neurotwin.fleet")
 
 START_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
@@ -458,6 +461,13 @@ def run_fleet(
         with contextlib.suppress(FleetError):
             recorder.wait(lambda: rec.cloud_steps >= steps and all(rec.log_steps[u] >= steps for u in final_members),
                           1.0 if applied else STEP_TIMEOUT_S, procs, "the flight records")
+        with rec.cond:
+            short = {u: rec.log_steps[u] for u in final_members if rec.log_steps[u] < steps}
+            cloud_short = rec.cloud_steps < steps
+        if (short or cloud_short) and not applied:  # a fault-free run should have everything: say so
+            log.warning("incomplete flight record: %s%s (their steps are NaN in the record)",
+                        ", ".join(f"uav {u} logged {n}/{steps} steps" for u, n in short.items()),
+                        f"{', ' if short else ''}cloud {rec.cloud_steps}/{steps} steps" if cloud_short else "")
         t_step = time.perf_counter() - t1
         with contextlib.suppress(FleetError):  # the links' counters come with the stop tick
             recorder.wait(lambda: len(rec.chaos_stats) >= 1 + len(ids) or applied, 1.0, procs, "chaos counters")
