@@ -7,7 +7,9 @@ counted and logged, never raised inside a callback.
 
 Lockstep, per tick ``(seq, step0, n, need_states)``: wait until it holds the edge telemetry the
 tick names (an edge that is gone is not waited for), re-anchor the twins to it (twin sync), step
-the batch, publish the references, then the batch manifest (for the edges). The per-step cloud
+the batch, publish the references and the manifests (`_publish_manifests`: under a fixed schedule
+right after step0, the only step with references, so the edges step while the cloud computes
+the rest of the batch). The per-step cloud
 record (for the recorder) goes out in chunks of ``RECORD_CHUNK_STEPS`` steps and at the stop tick.
 
 Membership comes with the tick (the clock's liveliness view, so it changes at the same step in

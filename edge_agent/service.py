@@ -4,10 +4,12 @@ It subscribes to its own ``uav/<id>/ref``, publishes ``uav/<id>/state`` telemetr
 liveliness token ``uav/<id>/alive`` and, in lockstep, follows the clock's ticks on ``sim/tick``.
 Every payload is validated; an invalid one is counted and logged, never raised in a callback.
 
-Lockstep, per tick ``(seq, step0, n)``: unless the tick says the cloud is down, wait for the
-cloud's manifest of that tick (which steps carry a reference for this UAV) and for those
-references -- a chaos fate note (`common.harness.FateNote`) on a reference also ends the wait; a
-*delayed* reference is waited for, and applied, at its release step -- then step the batch and
+Lockstep, per tick ``(seq, step0, n)`` (ticks come in bundles): unless the tick says the cloud is
+down, wait for the references of the batch -- known from the step-0 reference itself under a fixed
+(paper, periodic) schedule, else from the cloud's manifest for this edge on
+``sim/edge/<id>/batch`` -- and for those references (a chaos fate note, `common.harness.FateNote`,
+on a reference also ends the wait; a *delayed* reference is waited for, and applied, at its
+release step), then step the batch and
 publish one telemetry `StateBatch` on the control link (the last step of the batch, with the
 tick's seq; it is also the acknowledgement). The full per-step flight log goes to
 ``sim/edge/<id>/log`` in chunks of ``LOG_CHUNK_STEPS`` steps and at the stop tick.

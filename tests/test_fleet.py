@@ -120,3 +120,15 @@ def test_a_reused_run_folder_starts_fresh(tmp_path):
     (tmp_path / "logs" / "edge1.log").write_text("older run\n")
     run_fleet(sc, tmp_path)
     assert "older run" not in (tmp_path / "logs" / "edge1.log").read_text()
+
+
+def test_event_schedule_fleet_matches_sim(tmp_path):
+    # send-on-delta: references inside a batch, announced by per-edge manifests (not by step 0)
+    sc = load_builtin("flock6").with_steps(100).with_overrides(schedule={"kind": "event", "period": 5,
+                                                                        "threshold": 0.05, "max_silence": 20})
+    fleet, sim = run_fleet(sc, tmp_path), run_sim(sc)
+    assert sim.record.ref_sent.sum() < sim.record.ref_sent.size  # the schedule does skip references
+    assert np.array_equal(fleet.record.ref_sent, sim.record.ref_sent)
+    assert np.array_equal(fleet.record.spikes, sim.record.spikes)
+    np.testing.assert_allclose(fleet.record.edge_p, sim.record.edge_p, rtol=0, atol=1e-12)
+    assert np.array_equal(fleet.counters.ref_bytes, sim.counters.ref_bytes)

@@ -26,7 +26,7 @@ from common.protocol import (
     decode_tick,
 )
 
-DECODERS = (decode_reference, decode_state, decode_tick, decode_ack, decode_any)
+DECODERS = (decode_reference, decode_state, decode_tick, P.decode_ticks, P.decode_tick_bundle, decode_ack, decode_any)
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 # --------------------------------------------------------------------------- keys
@@ -189,6 +189,28 @@ def test_tick_round_trip(t: Tick) -> None:
 @given(acks)
 def test_ack_round_trip(a: Ack) -> None:
     assert decode_ack(a.encode()) == a
+
+
+@FAST
+@given(st.integers(0, 1000), st.integers(1, P.MAX_TICKS_PER_BUNDLE), st.booleans())
+def test_tick_bundle_round_trip(seq0: int, count: int, ends_with_stop: bool) -> None:
+    ticks = tuple(Tick(seq=seq0 + i, step0=5 * (seq0 + i), n=5, need_states={1: seq0 + i - 1},
+                       active=(1, 2), stop=ends_with_stop and i == count - 1) for i in range(count))
+    payload = P.TickBundle(ticks).encode()
+    assert P.decode_ticks(payload) == ticks and decode_any(payload) == P.TickBundle(ticks)
+    assert P.decode_ticks(ticks[0].encode()) == (ticks[0],)  # a single tick is a bundle of one
+
+
+def test_bad_tick_bundles_are_rejected() -> None:
+    t = [Tick(seq=i, step0=i, n=1) for i in range(3)]
+    for bad in ((), (t[0], t[2]), (Tick(seq=0, step0=0, n=0, stop=True), t[1]),
+                tuple(Tick(seq=i, step0=i) for i in range(P.MAX_TICKS_PER_BUNDLE + 1))):
+        with pytest.raises(ProtocolError):
+            P.TickBundle(bad)
+    good = msgpack.unpackb(P.TickBundle(tuple(t)).encode(), strict_map_key=False)
+    for ticks_field in ([], "x", [1, 2], [{**good["ticks"][0], "seq": -1}], [good["ticks"][0], good["ticks"][0]]):
+        with pytest.raises(ProtocolError):
+            P.decode_ticks(msgpack.packb({**good, "ticks": ticks_field}, use_bin_type=True))
 
 
 def test_negative_zero_and_extremes_are_bit_exact() -> None:
