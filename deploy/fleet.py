@@ -5,8 +5,9 @@ fork), waits for their liveliness tokens, then acts as the lockstep clock and th
 
 - clock: one `Tick` per batch of `common.clock.batch_plan`; tick ``j`` names the state batch
   ``j-1`` of every edge, which the cloud must hold before it re-anchors its twins, and an edge
-  steps tick ``j`` only with the cloud's manifest of tick ``j``; so the clock may run up to
-  ``TICK_WINDOW`` ticks ahead of the slowest edge without changing a single number;
+  steps tick ``j`` only with its references of tick ``j`` (its step-0 reference, or the cloud's
+  manifest for it); so the clock may run ahead of the slowest edge, ``TICK_WINDOW`` ticks or more,
+  sent ``TICK_BUNDLE`` to a message, without changing a single number;
 - recorder: subscribes to the edges' telemetry (``uav/*/state``: counted in messages and payload
   bytes, and the clock's progress), to their flight logs and to the cloud's record, and fills the
   same `FlightRecord` the sim fills. References (cloud -> edge) are counted from the cloud's record,
@@ -405,8 +406,8 @@ def run_fleet(
 
             for j, (k0, n) in enumerate(batches):
                 # ticks run ahead of the fleet by a window, a bundle at a time: the services' explicit
-                # waits (the cloud on the telemetry a tick names, an edge on the cloud's manifest) keep
-                # the run deterministic, and the clock is off the critical path
+                # waits (the cloud on the telemetry a tick names, an edge on its references) keep the
+                # run deterministic, and the clock is off the critical path
                 if len(ticks) < len(batches) and len(ticks) < j + TICK_WINDOW:
                     first = len(ticks)
                     members, cloud_up = _members(rec, fleet, ids)  # one liveliness view per bundle
