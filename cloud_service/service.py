@@ -26,6 +26,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -60,6 +61,7 @@ class CloudService(ServiceShell):
         # a chunk of the record stays well under the wire's 1 MiB payload limit (4 arrays of 3 floats per UAV)
         self._chunk_steps = max(1, min(RECORD_CHUNK_STEPS, (512 * 1024) // (scenario.n_uavs * (4 * 3 * 8 + 1 + 4))))
         self._state_fates: dict[tuple[int, int], harness.FateNote] = {}
+        self._need: Mapping[int, int] | None = None  # the telemetry the stepping thread waits for
         self._last_tick = -1
         self._out: list[tuple[str, bytes]] = []
         self._cache: OrderedDict[int, list[tuple[str, bytes]]] = OrderedDict()  # tick -> what we put
@@ -89,6 +91,13 @@ class CloudService(ServiceShell):
             per_uav[batch.seq] = batch
             for old in [s for s in per_uav if s < batch.seq - 16]:
                 del per_uav[old]
+            self._notify_if_ready()
+
+    def _notify_if_ready(self) -> None:
+        """Wake the stepping thread once the telemetry it waits for is all here (not at every
+        message: each wake is a thread switch on a busy machine). Call with ``_cond`` held."""
+        need = self._need
+        if need is None or all(self._have(u, s) for u, s in need.items()):
             self._cond.notify_all()
 
     def _on_edge(self, key: str, alive: bool) -> None:
@@ -97,7 +106,7 @@ class CloudService(ServiceShell):
             return
         with self._cond:
             (self._alive.add if alive else self._alive.discard)(uav)
-            self._cond.notify_all()
+            self._notify_if_ready()
 
     # ------------------------------------------------------------------ stepping
 
@@ -106,7 +115,7 @@ class CloudService(ServiceShell):
         if note is not None and note.kind == "state":
             with self._cond:
                 self._state_fates[(note.uav, note.seq)] = note
-                self._cond.notify_all()
+                self._notify_if_ready()
 
     def _have(self, uav: int, seq: int) -> bool:
         """The telemetry ``seq`` of ``uav`` is here, or its fate note, or the UAV is gone."""
@@ -139,12 +148,14 @@ class CloudService(ServiceShell):
         sc, core = self.scenario, self.core
         deadline = time.monotonic() + WAIT_S
         with self._cond:
+            self._need = tick.need_states
             while not all(self._have(u, s) for u, s in tick.need_states.items()):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     log.warning("tick %d: telemetry missing, twins run on", tick.seq)
                     break
                 self._cond.wait(min(left, 0.5))
+            self._need = None
             noted = {u for u, s in tick.need_states.items() if (u, s) in self._state_fates}
             # telemetry the chaos layer delayed or corrupted is not used even if it is here (its arrival
             # time would decide the run): that batch the twin runs open loop

@@ -220,6 +220,8 @@ def _str(field: str, x: Any, allowed: tuple[str, ...] | None = None) -> str:
 
 def _floats(field: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
     """A read-only, owned ``<f8`` array of ``shape`` with finite entries, |x| <= MAX_ABS."""
+    if type(x) is np.ndarray and x.dtype == _F8 and _views_bytes(x):
+        return _check_floats(field, x, shape)  # decoded: a view of the immutable payload, no copy needed
     if isinstance(x, bytes | bytearray | memoryview | str):
         raise ProtocolError("must be an array of numbers, not bytes/str", field)
     try:
@@ -227,6 +229,15 @@ def _floats(field: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
     except (TypeError, ValueError, OverflowError) as e:
         raise ProtocolError(f"not a numeric array ({e})", field) from None
     return _check_floats(field, a, shape)
+
+
+def _views_bytes(a: np.ndarray) -> bool:
+    """Whether ``a`` is a view of an immutable ``bytes`` object (a decoded payload): such an array
+    can be kept as it is -- nobody can change it."""
+    base = a.base
+    while isinstance(base, np.ndarray):
+        base = base.base
+    return isinstance(base, bytes)
 
 
 def _check_floats(field: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

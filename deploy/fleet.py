@@ -31,6 +31,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -153,6 +154,9 @@ class FleetRecorder:
         self.stats = DecodeStats()
         self.cond = threading.Condition()
         self.state_seen: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}  # uav -> state seqs
+        self.state_count: Counter[int] = Counter()  # state seq -> UAVs that sent it
+        self.awaiting: tuple[int, int] | None = None  # (tick seq, members) the clock waits for
+        self.alive_changes = 0  # liveliness events seen (the clock looks for dead processes on a change)
         self.alive_before_router: set[str] = set()
         self.chaos_stats: dict[str, Any] = {}  # role -> chaos.commands.ChaosStats
         self.modes: list[tuple[int, int, int]] = []  # (uav, end step, mode) from each telemetry batch
@@ -175,6 +179,7 @@ class FleetRecorder:
     def _on_alive(self, key: str, alive: bool) -> None:
         with self.cond:
             (self.alive.add if alive else self.alive.discard)(key)
+            self.alive_changes += 1
             self.cond.notify_all()
 
     def _on_state(self, key: str, payload: bytes) -> None:
@@ -187,9 +192,13 @@ class FleetRecorder:
         with self.cond:
             self.counters.state_msgs[b.uav - 1] += 1
             self.counters.state_bytes[b.uav - 1] += len(payload)
-            self.state_seen[b.uav].add(b.seq)
+            if b.seq not in self.state_seen[b.uav]:
+                self.state_seen[b.uav].add(b.seq)
+                self.state_count[b.seq] += 1
             self.modes.append((b.uav, b.step0 + b.n, MODE_CODES[b.mode]))
-            self.cond.notify_all()
+            # wake the clock when the tick it waits for may be done, not at every telemetry message
+            if self.awaiting is None or (b.seq == self.awaiting[0] and self.state_count[b.seq] >= self.awaiting[1]):
+                self.cond.notify_all()
 
     def _on_log(self, key: str, payload: bytes) -> None:
         b = self.stats.decode(protocol.decode_state, payload)
@@ -248,15 +257,22 @@ class FleetRecorder:
     def wait(self, ready: Callable[[], bool], timeout_s: float, procs: ProcessGroup, what: str) -> None:
         """Wait until ``ready()``; raise `FleetError` if a process dies or the timeout passes."""
         deadline = time.monotonic() + timeout_s
+        checked, seen_changes = time.monotonic(), self.alive_changes
         with self.cond:
             while not ready():
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                left = deadline - now
                 if left <= 0:
                     procs.check()
                     raise FleetError(f"timed out after {timeout_s:g} s waiting for {what}")
-                self.cond.wait(min(left, 0.25))
-                if not ready():
+                # look for dead processes when a liveliness token came or went, and a few times a
+                # second -- not at every wake (each look is a waitpid per process)
+                if seen_changes != self.alive_changes or now - checked >= 0.25:
                     procs.check()
+                    checked, seen_changes = now, self.alive_changes
+                self.cond.wait(min(left, 0.25))
+        if seen_changes != self.alive_changes:
+            procs.check()
 
     def fill_modes(self) -> None:
         """Per-step modes from the telemetry (each batch's worst mode for its steps); steps with no
@@ -427,6 +443,8 @@ def run_fleet(
                     return all(j in rec.state_seen[u] or (u, j) in rec.state_fates
                                or protocol.uav_alive_key(fleet, u) not in alive for u in members_of[j])
 
+                with rec.cond:
+                    rec.awaiting = (j, len(members_of[j]))
                 waited = 0.0
                 while True:  # a lost tick (router restart) is re-sent; services answer a repeat
                     try:
@@ -437,6 +455,8 @@ def run_fleet(
                             raise FleetError(f"{exc} (steps {k0}..{k0 + n - 1}, waited {waited:g} s)") from None
                         waited += RESEND_S
                         send_ticks(j)
+                with rec.cond:
+                    rec.awaiting = None
                 recorder.steps_done = k0 + n
                 while faults and faults[0].step <= k0 + n:
                     fault = faults.pop(0)
