@@ -219,7 +219,8 @@ def _str(field: str, x: Any, allowed: tuple[str, ...] | None = None) -> str:
 
 
 def _floats(field: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """A read-only, owned ``<f8`` array of ``shape`` with finite entries, |x| <= MAX_ABS."""
+    """A read-only ``<f8`` array of ``shape`` that nothing else can change (a copy, or a decoded
+    view of immutable payload bytes), with finite entries, |x| <= MAX_ABS."""
     if type(x) is np.ndarray and x.dtype == _F8 and _views_bytes(x):
         return _check_floats(field, x, shape)  # decoded: a view of the immutable payload, no copy needed
     if isinstance(x, bytes | bytearray | memoryview | str):
