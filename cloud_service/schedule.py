@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.clock import is_fixed_send_step  # noqa: F401 (re-exported: the schedule's fixed steps)
+from common.clock import is_fixed_send_step
 from common.scenario import Schedule
 
 

@@ -286,6 +286,11 @@ def _bin(field: str, x: Any, dtype: np.dtype, count: int) -> np.ndarray:
 
 def _unpack(payload: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
     """msgpack-decode ``payload`` into a map of ``kind`` with exactly the given fields."""
+    return _check_map(_load(payload), kind, required, optional)
+
+
+def _load(payload: Any) -> Any:
+    """msgpack-decode a payload of at most ``MAX_PAYLOAD_BYTES`` (any object; not yet checked)."""
     if isinstance(payload, bytearray | memoryview):
         payload = bytes(payload)
     if not isinstance(payload, bytes):
@@ -293,10 +298,9 @@ def _unpack(payload: Any, kind: str, required: tuple[str, ...], optional: tuple[
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise ProtocolError(f"too large ({len(payload)} > {MAX_PAYLOAD_BYTES} bytes)")
     try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False, use_list=True)
+        return msgpack.unpackb(payload, raw=False, strict_map_key=False, use_list=True)
     except Exception as e:  # msgpack raises many types (ExtraData, FormatError, TypeError, ...)
         raise ProtocolError(f"not valid msgpack ({type(e).__name__})") from None
-    return _check_map(obj, kind, required, optional)
 
 
 def _check_map(obj: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
@@ -666,14 +670,18 @@ def decode_ticks(payload: bytes) -> tuple[Tick, ...]:
 
 @lru_cache(maxsize=8)
 def _decode_ticks_memo(payload: bytes) -> tuple[Tick, ...]:
-    if peek_kind(payload) != "ticks":
-        return (decode_tick(payload),)
-    return decode_tick_bundle(payload).ticks
+    obj = _load(payload)  # unpacked once, whichever of the two kinds it is
+    if isinstance(obj, dict) and obj.get("k") == "ticks":
+        return _bundle_of(_check_map(obj, "ticks", ("ticks",))).ticks
+    return (_tick_of(_check_map(obj, "tick", _TICK_REQUIRED, _TICK_OPTIONAL)),)
 
 
 def decode_tick_bundle(payload: bytes) -> TickBundle:
     """Decode a `TickBundle`."""
-    m = _unpack(payload, "ticks", ("ticks",))
+    return _bundle_of(_unpack(payload, "ticks", ("ticks",)))
+
+
+def _bundle_of(m: dict) -> TickBundle:
     raw = m["ticks"]
     if not isinstance(raw, list) or not 1 <= len(raw) <= MAX_TICKS_PER_BUNDLE:
         raise ProtocolError(f"must be a list of 1..{MAX_TICKS_PER_BUNDLE} ticks", "ticks")

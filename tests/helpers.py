@@ -1,4 +1,5 @@
-"""Helpers the integration tests share: a router process, stopping processes, finding orphans."""
+"""Helpers the tests share: a router process, stopping processes, finding orphans, and the
+hypothesis strategy of arbitrary msgpack values the decoders are fed."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+
+from hypothesis import strategies as st
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -45,3 +48,13 @@ def processes_mentioning(text: str) -> list[str]:
         if text in cmd:
             found.append(cmd)
     return found
+
+
+# any msgpack value (nested lists and maps of scalars): what a hostile peer can put on a key
+msgpack_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=10)
+    | st.binary(max_size=64),
+    lambda children: st.lists(children, max_size=5)
+    | st.dictionaries(st.text(max_size=8) | st.integers(-(2**63), 2**64 - 1), children, max_size=5),
+    max_leaves=20,
+)

@@ -77,7 +77,6 @@ class Flood:
         self.states: list[tuple[int, bytes]] = []
         self.manifests: list[bytes] = []
         self.sent: dict[str, int] = {}
-        self.ref_msgs = np.zeros(n_uavs, dtype=np.int64)  # flood messages put on uav/<id>/ref (for the counters)
         self.state_msgs = np.zeros(n_uavs, dtype=np.int64)
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -99,11 +98,8 @@ class Flood:
         self.t.put(key, payload)
         self.sent[what] = self.sent.get(what, 0) + 1
         uav = P.uav_id_from_key(key)
-        if uav is not None and 1 <= uav <= self.n:
-            if key.endswith("/ref"):
-                self.ref_msgs[uav - 1] += 1
-            elif key.endswith("/state"):
-                self.state_msgs[uav - 1] += 1
+        if uav is not None and 1 <= uav <= self.n and key.endswith("/state"):
+            self.state_msgs[uav - 1] += 1
 
     def garbage(self) -> bytes:
         r = self.rng

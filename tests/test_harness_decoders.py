@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from common import harness as H
 from common.protocol import MAX_INT, MAX_UAV, ProtocolError, ref_key, state_key
+from tests.helpers import msgpack_values
 
 DECODERS = [H.decode_manifest, H.decode_cloud_record, H.decode_edge_summary, H.decode_fate]
 
@@ -102,15 +103,6 @@ def test_arbitrary_bytes_only_raise_protocol_error(data: bytes) -> None:
     for dec in DECODERS:
         with contextlib.suppress(ProtocolError):
             dec(data)
-
-
-msgpack_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=10)
-    | st.binary(max_size=64),
-    lambda children: st.lists(children, max_size=5)
-    | st.dictionaries(st.text(max_size=8) | st.integers(-(2**63), 2**64 - 1), children, max_size=5),
-    max_leaves=20,
-)
 
 
 @settings(max_examples=300, deadline=None)

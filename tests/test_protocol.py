@@ -25,6 +25,7 @@ from common.protocol import (
     decode_state,
     decode_tick,
 )
+from tests.helpers import msgpack_values
 
 DECODERS = (decode_reference, decode_state, decode_tick, P.decode_ticks, P.decode_tick_bundle, decode_ack, decode_any)
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -268,21 +269,6 @@ def test_arbitrary_bytes_only_raise_protocol_error(data: bytes) -> None:
     for dec in DECODERS:
         with contextlib.suppress(ProtocolError):
             dec(data)
-
-
-msgpack_values = st.recursive(
-    st.none()
-    | st.booleans()
-    | st.integers(-(2**63), 2**64 - 1)
-    | st.floats()
-    | st.text(max_size=10)
-    | st.binary(max_size=64),
-    lambda children: (
-        st.lists(children, max_size=5)
-        | st.dictionaries(st.text(max_size=8) | st.integers(-(2**63), 2**64 - 1), children, max_size=5)
-    ),
-    max_leaves=20,
-)
 
 
 @settings(max_examples=300, deadline=None)
