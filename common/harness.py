@@ -5,8 +5,11 @@
   steps (arrival order between publishers is not guaranteed, see DESIGN.md).
 - `CloudRecord` (``sim/cloud/record``): the cloud's per-step ``u``, targets, twin states and send
   mask for the batch, for the fleet's recorder (the twin side of the flight record).
-- the edge's flight log (``sim/edge/<id>/log``): its full per-step `StateBatch` for each batch,
-  while the control link (``uav/<id>/state``) carries only `telemetry` of that batch;
+- `EdgeLog` (``sim/edge/<id>/log``): the edge's full per-step flight log in chunks (its states,
+  outputs, spikes and modes, and the telemetry it put on the control link), while the control
+  link (``uav/<id>/state``) carries only `telemetry` of each batch;
+- the edges' `common.protocol.Ack` (``sim/ack/edge-<id>``): an edge finished a tick -- sent only
+  while the cloud is down (while it is up, the cloud's manifest marks the fleet's progress);
 - `EdgeSummary` (``sim/edge/<id>/summary``): an edge's totals at the end of a run (spikes, ops,
   weight updates, rejections) and its spike raster.
 
@@ -25,6 +28,7 @@ import numpy as np
 from common.protocol import (
     MAX_PAYLOAD_BYTES,
     MAX_UAV,
+    MODES,
     SCHEMA_VERSION,
     ProtocolError,
     StateBatch,
@@ -34,6 +38,7 @@ from common.protocol import (
     _pack,
     _set,
     _unpack,
+    decode_state,
 )
 
 _F8 = np.dtype("<f8")
@@ -212,6 +217,64 @@ def flight_log_key(fleet: str, uav: int | str) -> str:
     from common.protocol import sim_key
 
     return sim_key(fleet, "edge", str(uav), "log")
+
+
+def edge_ack_name(uav: int) -> str:
+    """The `common.protocol.Ack` name of an edge (key ``sim/ack/edge-<id>``)."""
+    return f"edge-{uav}"
+
+
+def uav_of_ack(name: str) -> int | None:
+    """The UAV id of an edge's ack name, or None if ``name`` is not one."""
+    prefix, _, uav = name.partition("-")
+    if prefix != "edge" or not uav.isdigit() or len(uav) > 7:
+        return None
+    return int(uav) if 1 <= int(uav) <= MAX_UAV else None
+
+
+@dataclass(frozen=True, eq=False)
+class EdgeLog(_Message):
+    """A chunk of an edge's flight log (``sim/edge/<id>/log``), for the recorder.
+
+    ``batch``: the per-step states, outputs and spike counts of the chunk's steps (a `StateBatch`);
+    ``modes`` (n,) the edge's mode at each step (`common.records.MODE_CODES`); ``tick_seq`` the last
+    lockstep tick the edge had completed (-1: none, or realtime) -- the clock's progress when the
+    cloud is down; ``tele_msgs``/``tele_bytes`` the control-link telemetry messages and payload
+    bytes the edge put since its previous chunk (the recorder counts edge -> cloud traffic from
+    them rather than subscribing to every edge's telemetry)."""
+
+    batch: StateBatch
+    modes: np.ndarray
+    tick_seq: int = -1
+    tele_msgs: int = 0
+    tele_bytes: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.batch, StateBatch):
+            raise ProtocolError("must be a StateBatch", "batch")
+        modes = np.asarray(self.modes)
+        if modes.shape != (self.batch.n,) or (modes.size and (modes.dtype.kind not in "iu" or modes.min() < 0
+                                                            or modes.max() >= len(MODES))):
+            raise ProtocolError(f"must be {self.batch.n} mode codes in [0, {len(MODES)})", "modes")
+        _set(self, "modes", modes.astype(_U1))
+        _set(self, "tick_seq", _int("tick_seq", self.tick_seq, -1))
+        _set(self, "tele_msgs", _int("tele_msgs", self.tele_msgs, 0))
+        _set(self, "tele_bytes", _int("tele_bytes", self.tele_bytes, 0))
+
+    def encode(self) -> bytes:
+        return _pack({"v": SCHEMA_VERSION, "k": "edge_log", "batch": self.batch.encode(),
+                      "modes": self.modes.tobytes(), "tick_seq": self.tick_seq, "tele_msgs": self.tele_msgs,
+                      "tele_bytes": self.tele_bytes})
+
+
+def decode_edge_log(payload: bytes, uav: int | None = None) -> EdgeLog:
+    """Decode an `EdgeLog`; if ``uav`` is given, its batch must be that UAV's."""
+    m = _unpack(payload, "edge_log", ("batch", "modes", "tick_seq", "tele_msgs", "tele_bytes"))
+    if not isinstance(m["batch"], bytes):
+        raise ProtocolError("must be an encoded StateBatch (msgpack bin)", "batch")
+    batch = decode_state(m["batch"], uav=uav)
+    return EdgeLog(batch=batch, modes=_bin("modes", m["modes"], _U1, batch.n), tick_seq=m["tick_seq"],
+                   tele_msgs=m["tele_msgs"], tele_bytes=m["tele_bytes"])
 
 
 def telemetry(uav: int, seq: int, step0: int, p: np.ndarray, v: np.ndarray, u_hat: np.ndarray, spikes: np.ndarray,

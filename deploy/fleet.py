@@ -8,11 +8,18 @@ fork), waits for their liveliness tokens, then acts as the lockstep clock and th
   steps tick ``j`` only with its references of tick ``j`` (its step-0 reference, or the cloud's
   manifest for it); so the clock may run ahead of the slowest edge, ``TICK_WINDOW`` ticks or more,
   sent ``TICK_BUNDLE`` to a message, without changing a single number;
-- recorder: subscribes to the edges' telemetry (``uav/*/state``: counted in messages and payload
-  bytes, and the clock's progress), to their flight logs and to the cloud's record, and fills the
-  same `FlightRecord` the sim fills. References (cloud -> edge) are counted from the cloud's record,
-  which carries each reference's payload size: a subscription to every reference would cost the
-  fleet one more delivery per UAV and batch (about 15 % of the stepping time of flock6).
+- recorder: subscribes to the edges' flight logs and the cloud's record, and fills the same
+  `FlightRecord` the sim fills. It does not subscribe to the control link: each delivery through
+  the router costs the fleet a few hundred microseconds of CPU, and a subscription to every
+  reference and every telemetry message would add two per UAV and batch (about 30 % of flock6's
+  stepping time). The control link is counted where it is sent: references (cloud -> edge) from
+  the cloud's record, which carries each reference's payload size; telemetry (edge -> cloud) from
+  the edges' flight-log chunks, which carry the messages and bytes the edge put.
+- progress: tick ``j`` is done when the cloud's manifest of tick ``j+1`` is out (``sim/cloud/batch``:
+  the cloud had every telemetry tick ``j+1`` names, so every edge had finished ``j``), or -- when
+  the cloud is down -- when every member's `Ack` (``sim/ack/edge-<id>``) or flight-log chunk says
+  it finished ``j``. The stop tick goes out with the last bundle, so the last tick is done when
+  the edges' final log chunks are in.
 
 At the end (success, failure or Ctrl-C) every process it started is stopped (SIGTERM, then
 SIGKILL) and waited for; their logs are in ``<run>/logs``. A process that dies is reported with its
@@ -31,7 +38,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -153,25 +159,22 @@ class FleetRecorder:
         self.counters = LinkCounters(n)
         self.stats = DecodeStats()
         self.cond = threading.Condition()
-        self.state_seen: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}  # uav -> state seqs
-        self.state_count: Counter[int] = Counter()  # state seq -> UAVs that sent it
-        self.awaiting: tuple[int, int] | None = None  # (tick seq, members) the clock waits for
+        self.edge_done: dict[int, int] = dict.fromkeys(range(1, n + 1), -1)  # uav -> last tick it finished
+        self.cloud_done = -1  # the last tick every edge the cloud waited for had finished
         self.alive_changes = 0  # liveliness events seen (the clock looks for dead processes on a change)
         self.alive_before_router: set[str] = set()
         self.chaos_stats: dict[str, Any] = {}  # role -> chaos.commands.ChaosStats
-        self.modes: list[tuple[int, int, int]] = []  # (uav, end step, mode) from each telemetry batch
-        self.state_fates: set[tuple[int, int]] = set()  # (uav, seq) of telemetry chaos did not deliver
         self.log_steps: dict[int, int] = {i: 0 for i in range(1, n + 1)}  # steps of flight log received
         self.cloud_steps = 0  # steps of cloud record received
         self.summaries: dict[int, harness.EdgeSummary] = {}
         self.alive: set[str] = set()
         self.steps_done = 0
         self.subs = [
-            transport.subscribe(protocol.states_wildcard(fleet), self._on_state),
+            transport.subscribe(harness.manifest_key(fleet), self._on_manifest),
+            transport.subscribe(protocol.ack_key(fleet, "*"), self._on_ack),
             transport.subscribe(harness.flight_log_key(fleet, "*"), self._on_log),
             transport.subscribe(harness.cloud_record_key(fleet), self._on_cloud_record),
             transport.subscribe(harness.edge_summary_key(fleet, "*"), self._on_summary),
-            transport.subscribe(harness.fate_key(fleet), self._on_fate),
             transport.subscribe(protocol.chaos_key(fleet, "stats", "*"), self._on_chaos_stats),
             transport.watch_liveliness(protocol.fleet_prefix(fleet) + "/**", self._on_alive),
         ]
@@ -182,28 +185,28 @@ class FleetRecorder:
             self.alive_changes += 1
             self.cond.notify_all()
 
-    def _on_state(self, key: str, payload: bytes) -> None:
-        """Control-link telemetry: counted, and its seq marks the edge's batch done (the flight data
-        comes from the log)."""
-        uav = protocol.uav_id_from_key(key)
-        b = self.stats.decode(protocol.decode_state, payload, uav=uav)
-        if b is None or b.uav > self.scenario.n_uavs:
-            return
-        with self.cond:
-            self.counters.state_msgs[b.uav - 1] += 1
-            self.counters.state_bytes[b.uav - 1] += len(payload)
-            if b.seq not in self.state_seen[b.uav]:
-                self.state_seen[b.uav].add(b.seq)
-                self.state_count[b.seq] += 1
-            self.modes.append((b.uav, b.step0 + b.n, MODE_CODES[b.mode]))
-            # wake the clock when the tick it waits for may be done, not at every telemetry message
-            if self.awaiting is None or (b.seq == self.awaiting[0] and self.state_count[b.seq] >= self.awaiting[1]):
+    def _on_manifest(self, key: str, payload: bytes) -> None:
+        """The cloud's manifest of tick ``j``: it had the telemetry of ``j-1`` it waited for."""
+        m = self.stats.decode(harness.decode_manifest, payload)
+        if m is not None and m.tick_seq - 1 > self.cloud_done:
+            with self.cond:
+                self.cloud_done = m.tick_seq - 1
+                self.cond.notify_all()
+
+    def _on_ack(self, key: str, payload: bytes) -> None:
+        ack = self.stats.decode(protocol.decode_ack, payload)
+        uav = None if ack is None else harness.uav_of_ack(ack.name)
+        if uav is not None and uav in self.edge_done:
+            with self.cond:
+                self.edge_done[uav] = max(self.edge_done[uav], ack.tick_seq)
                 self.cond.notify_all()
 
     def _on_log(self, key: str, payload: bytes) -> None:
-        b = self.stats.decode(protocol.decode_state, payload)
-        if b is None or b.uav > self.scenario.n_uavs or b.step0 + b.n > self.scenario.steps:
+        """A flight-log chunk: the edge's per-step record, its telemetry counts and progress."""
+        chunk = self.stats.decode(harness.decode_edge_log, payload, uav=protocol.uav_id_from_key(key))
+        if chunk is None or chunk.batch.uav > self.scenario.n_uavs or chunk.batch.last_step > self.scenario.steps:
             return
+        b = chunk.batch
         i, k0, n = b.uav - 1, b.step0, b.n
         rec = self.record
         with self.cond:
@@ -211,7 +214,11 @@ class FleetRecorder:
             rec.edge_v[k0:k0 + n + 1, i] = b.v
             rec.u_hat[k0:k0 + n, i] = b.u_hat
             rec.spikes[k0:k0 + n, i] = b.spikes
+            rec.mode[k0:k0 + n, i] = chunk.modes
+            self.counters.state_msgs[i] += chunk.tele_msgs  # edge -> cloud traffic, counted where it was sent
+            self.counters.state_bytes[i] += chunk.tele_bytes
             self.log_steps[b.uav] += n
+            self.edge_done[b.uav] = max(self.edge_done[b.uav], chunk.tick_seq)
             self.cond.notify_all()
 
     def _on_cloud_record(self, key: str, payload: bytes) -> None:
@@ -230,13 +237,6 @@ class FleetRecorder:
                 self.counters.ref_bytes += c.ref_bytes.sum(axis=0, dtype=np.int64)
             self.cloud_steps += n
             self.cond.notify_all()
-
-    def _on_fate(self, key: str, payload: bytes) -> None:
-        note = self.stats.decode(harness.decode_fate, payload)
-        if note is not None and note.kind == "state":
-            with self.cond:
-                self.state_fates.add((note.uav, note.seq))
-                self.cond.notify_all()
 
     def _on_chaos_stats(self, key: str, payload: bytes) -> None:
         from chaos.commands import decode_stats
@@ -275,14 +275,9 @@ class FleetRecorder:
             procs.check()
 
     def fill_modes(self) -> None:
-        """Per-step modes from the telemetry (each batch's worst mode for its steps); steps with no
-        telemetry and no position are ``down``."""
+        """Steps with no logged position (the edge was down, or its log was lost) are ``down``; the
+        others have the mode the edge logged."""
         rec = self.record
-        last = {u: 0 for u in self.state_seen}
-        for uav, end, mode in sorted(self.modes):
-            start = max(last[uav], end - self.scenario.schedule.period)  # a batch is at most `period` steps
-            rec.mode[start:end, uav - 1] = mode
-            last[uav] = end
         rec.mode[np.isnan(rec.edge_p[1:, :, 0])] = MODE_CODES["down"]
 
     def close(self) -> None:
@@ -424,7 +419,7 @@ def run_fleet(
                 # ticks run ahead of the fleet by a window, a bundle at a time: the services' explicit
                 # waits (the cloud on the telemetry a tick names, an edge on its references) keep the
                 # run deterministic, and the clock is off the critical path
-                if len(ticks) < len(batches) and len(ticks) < j + TICK_WINDOW:
+                if len(members_of) < len(batches) and len(ticks) < j + TICK_WINDOW:
                     first = len(ticks)
                     members, cloud_up = _members(rec, fleet, ids)  # one liveliness view per bundle
                     while len(ticks) < min(len(batches), first + TICK_BUNDLE):
@@ -435,16 +430,20 @@ def run_fleet(
                         ticks.append(protocol.Tick(seq=seq, step0=s0, n=sn, need_states=need, active=tuple(members),
                                                    cloud_up=cloud_up))
                         members_of.append(members)
+                    if len(ticks) == len(batches):  # the stop tick goes with the last bundle: the last
+                        # batch is done when the edges' final flight-log chunks say so
+                        ticks.append(protocol.Tick(seq=len(batches), step0=scenario.steps, n=0, stop=True))
+                        procs.stopping = True  # from here on a service exits 0 by itself
                     send_ticks(first)
 
                 def done(j: int = j) -> bool:
+                    if rec.cloud_done >= j:  # the cloud had every telemetry of tick j it waited for
+                        return True
                     with rec.cond:
                         alive = set(rec.alive)
-                    return all(j in rec.state_seen[u] or (u, j) in rec.state_fates
-                               or protocol.uav_alive_key(fleet, u) not in alive for u in members_of[j])
+                    return all(rec.edge_done[u] >= j or protocol.uav_alive_key(fleet, u) not in alive
+                               for u in members_of[j])
 
-                with rec.cond:
-                    rec.awaiting = (j, len(members_of[j]))
                 waited = 0.0
                 while True:  # a lost tick (router restart) is re-sent; services answer a repeat
                     try:
@@ -455,8 +454,6 @@ def run_fleet(
                             raise FleetError(f"{exc} (steps {k0}..{k0 + n - 1}, waited {waited:g} s)") from None
                         waited += RESEND_S
                         send_ticks(j)
-                with rec.cond:
-                    rec.awaiting = None
                 recorder.steps_done = k0 + n
                 while faults and faults[0].step <= k0 + n:
                     fault = faults.pop(0)
@@ -471,9 +468,8 @@ def run_fleet(
                 if on_batch is not None:
                     on_batch(k0 + n, recorder)
         procs.stopping = True
-        if not realtime:
-            stop_tick = protocol.Tick(seq=len(batches), step0=scenario.steps, n=0, stop=True).encode()
-            transport.put(protocol.tick_key(fleet), stop_tick)
+        if not realtime and applied:  # again, for a service (re)started after it went out
+            transport.put(protocol.tick_key(fleet), ticks[-1].encode())
         steps = scenario.steps
         final_members, _ = _members(rec, fleet, ids)
         recorder.wait(lambda: all(u in rec.summaries for u in final_members), STEP_TIMEOUT_S, procs,

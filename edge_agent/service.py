@@ -76,6 +76,9 @@ class EdgeService(ServiceShell):
         self._cloud_gone = False  # set when the cloud's token vanishes (not before it was first seen)
         self._last_ref_seq = -1
         self._last_tick = -1
+        self._done_tick = -1  # the seq of the last batch stepped, whose telemetry is out (lockstep: its tick)
+        self._tele_msgs = 0  # control-link telemetry put since the last flight-log chunk
+        self._tele_bytes = 0
         self._tele: OrderedDict[int, bytes] = OrderedDict()  # tick seq -> telemetry payload
         self._step = 0
         steps = scenario.steps
@@ -83,6 +86,7 @@ class EdgeService(ServiceShell):
         self._log_v = np.zeros((steps + 1, 3))
         self._log_u_hat = np.zeros((steps, 3))
         self._log_spikes = np.zeros(steps, dtype=np.int64)
+        self._log_modes = np.zeros(steps, dtype=np.uint8)
         self._log_from = 0  # first step not yet sent in a flight-log chunk
         self._log_seq = 0
         self._raster_steps: list[np.ndarray] = []
@@ -162,7 +166,23 @@ class EdgeService(ServiceShell):
             latest = next(reversed(self._tele.values())) if (back and self._tele) else None
             self._cond.notify_all()
         if latest is not None:  # a (re)started cloud resumes from our latest telemetry
-            self.t.put(protocol.state_key(self.fleet, self.uav), latest)
+            self._put_state(latest)
+        if not alive:  # the clock now follows the edges' acks: say how far we got
+            self._ack(self._done_tick)
+
+    def _put_state(self, payload: bytes) -> None:
+        """Put telemetry on the control link, counted for the flight log's bandwidth figures."""
+        with self._cond:
+            self._tele_msgs += 1
+            self._tele_bytes += len(payload)
+        self.t.put(protocol.state_key(self.fleet, self.uav), payload)
+
+    def _ack(self, tick_seq: int) -> None:
+        """Tell the clock we finished tick ``tick_seq`` (harness traffic, sent only while the cloud
+        is down: then no manifest of the cloud's marks the fleet's progress)."""
+        if tick_seq >= 0:
+            self.t.put(protocol.ack_key(self.fleet, harness.edge_ack_name(self.uav)),
+                       protocol.Ack(name=harness.edge_ack_name(self.uav), tick_seq=tick_seq).encode())
 
     # ------------------------------------------------------------------ stepping
 
@@ -262,7 +282,7 @@ class EdgeService(ServiceShell):
             es = core.step(u)
             p[j + 1], v[j + 1], u_hat[j] = core.p, core.v, es.u_hat
             spikes[j] = es.spikes
-            modes.append(es.mode)
+            modes.append(MODE_CODES[es.mode])
             if es.spikes:
                 self._raster_steps.append(np.full(len(es.fired), k, dtype=np.int32))
                 self._raster_neurons.append(np.asarray(es.fired, dtype=np.int32))
@@ -273,7 +293,7 @@ class EdgeService(ServiceShell):
                 note = self._fate_steps.pop(s)
                 if note.fate != "delayed" or note.release_step < end:
                     self._fates.pop(note.seq, None)
-        mode = max(modes, key=lambda m: MODE_CODES[m]) if modes else core.mode
+        mode = protocol.MODES[max(modes)] if modes else core.mode
         batch = harness.telemetry(self.uav, seq, step0, p, v, u_hat, spikes, weight_updates=core.snn.weight_updates,
                                   mode=mode, ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
         payload = batch.encode()
@@ -281,10 +301,12 @@ class EdgeService(ServiceShell):
             self._tele[seq] = payload
             while len(self._tele) > CACHE_TICKS:
                 self._tele.popitem(last=False)
-        self.t.put(protocol.state_key(self.fleet, self.uav), payload)
+        self._put_state(payload)
+        self._done_tick = seq
         if end <= self.scenario.steps:
             self._log_p[step0:end + 1], self._log_v[step0:end + 1] = p, v
             self._log_u_hat[step0:end], self._log_spikes[step0:end] = u_hat, spikes
+            self._log_modes[step0:end] = modes
             if end - self._log_from >= LOG_CHUNK_STEPS:
                 self.flush_log(end)
         if self._plant is not None:
@@ -320,10 +342,15 @@ class EdgeService(ServiceShell):
         k0 = self._log_from
         if end <= k0:
             return
-        chunk = StateBatch(uav=self.uav, seq=self._log_seq, step0=k0, n=end - k0, p=self._log_p[k0:end + 1],
+        steps = StateBatch(uav=self.uav, seq=self._log_seq, step0=k0, n=end - k0, p=self._log_p[k0:end + 1],
                            v=self._log_v[k0:end + 1], u_hat=self._log_u_hat[k0:end], spikes=self._log_spikes[k0:end],
                            weight_updates=self.core.snn.weight_updates, mode=self.core.mode,
                            ref_seq=self._last_ref_seq, rejected=self.stats.rejected_total)
+        with self._cond:
+            msgs, size = self._tele_msgs, self._tele_bytes
+            self._tele_msgs = self._tele_bytes = 0
+        chunk = harness.EdgeLog(batch=steps, modes=self._log_modes[k0:end], tick_seq=self._done_tick,
+                                tele_msgs=msgs, tele_bytes=size)
         self.t.put(harness.flight_log_key(self.fleet, self.uav), chunk.encode())
         self._log_seq += 1
         self._log_from = end
@@ -344,7 +371,9 @@ class EdgeService(ServiceShell):
             with self._cond:
                 payload = self._tele.get(tick.seq)
             if payload is not None:
-                self.t.put(protocol.state_key(self.fleet, self.uav), payload)
+                self._put_state(payload)
+            if not tick.cloud_up or self._cloud_gone:
+                self._ack(self._done_tick)
             return True
         if tick.stop:
             self._last_tick = tick.seq
@@ -359,5 +388,7 @@ class EdgeService(ServiceShell):
             self._log_from = tick.step0  # joined mid-run: log from here
         self._last_tick = tick.seq
         self.step_batch(tick)
+        if not tick.cloud_up or self._cloud_gone:
+            self._ack(tick.seq)
         return True
 

@@ -14,8 +14,10 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from common.records import MODE_CODES, load_record
 from tests.helpers import processes_mentioning
 
 pytestmark = pytest.mark.integration
@@ -87,6 +89,10 @@ def test_fleet_survives_and_recovers(name, tmp_path):
     assert chaos["recovery"] and all(h["recovery_s"] is not None and h["recovery_s"] <= 3.0 for h in chaos["recovery"])
     assert all(chaos["checks"][i]["ok"] for i in range(len(chaos["checks"])))
     assert not processes_mentioning(str(tmp_path))
+    if name == "partition":  # the edges' logged modes: UAV 3 held position while cut off (3-5 s), no other did
+        record, _ = load_record(tmp_path / "run" / "flight.npz")
+        held = record.mode == MODE_CODES["hold"]
+        assert held[300:500, 2].any() and not held[:300].any() and not np.delete(held, 2, axis=1).any()
 
 
 def test_a_hypothesis_that_does_not_hold_exits_1(tmp_path):

@@ -38,6 +38,7 @@ def test_fleet_matches_sim(fleet_and_sim):
     for name in ("edge_p", "edge_v", "twin_p", "twin_v", "u", "u_hat", "targets"):
         np.testing.assert_allclose(getattr(f, name), getattr(s, name), rtol=0, atol=1e-12, err_msg=name)
     assert np.array_equal(f.ref_sent, s.ref_sent)
+    assert np.array_equal(f.mode, s.mode)  # per step, from the edges' flight logs
     assert fleet.neurons == sim.neurons and fleet.snn_ops == sim.snn_ops
     for name in ("ref_msgs", "ref_bytes", "state_msgs", "state_bytes"):
         assert np.array_equal(getattr(fleet.counters, name), getattr(sim.counters, name)), name

@@ -11,14 +11,15 @@ import contextlib
 
 import msgpack
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common import harness as H
-from common.protocol import MAX_INT, MAX_UAV, ProtocolError, ref_key, state_key
+from common.protocol import MAX_INT, MAX_UAV, MODES, ProtocolError, StateBatch, ref_key, state_key
 from tests.helpers import msgpack_values
 
-DECODERS = [H.decode_manifest, H.decode_cloud_record, H.decode_edge_summary, H.decode_fate]
+DECODERS = [H.decode_manifest, H.decode_cloud_record, H.decode_edge_summary, H.decode_fate, H.decode_edge_log]
 
 small = st.integers(0, 1000)
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
@@ -62,6 +63,18 @@ def fates(draw) -> H.FateNote:
     return H.FateNote(key=key, uav=uav, kind=kind, seq=draw(small), step=step, fate=fate, release_step=release)
 
 
+@st.composite
+def edge_logs(draw) -> H.EdgeLog:
+    n = draw(st.integers(1, 5))
+    arr = lambda *shape: np.array(draw(st.lists(finite, min_size=int(np.prod(shape)),  # noqa: E731
+                                                max_size=int(np.prod(shape))))).reshape(shape)
+    batch = StateBatch(uav=draw(st.integers(1, MAX_UAV)), seq=draw(small), step0=draw(small), n=n, p=arr(n + 1, 3),
+                       v=arr(n + 1, 3), u_hat=arr(n, 3), spikes=np.array(draw(st.lists(small, min_size=n, max_size=n))))
+    modes = np.array(draw(st.lists(st.integers(0, len(MODES) - 1), min_size=n, max_size=n)), dtype=np.uint8)
+    return H.EdgeLog(batch=batch, modes=modes, tick_seq=draw(st.integers(-1, 1000)), tele_msgs=draw(small),
+                     tele_bytes=draw(small))
+
+
 def _same(a, b) -> None:
     assert a.encode() == b.encode()
 
@@ -94,6 +107,32 @@ def test_fate_round_trip(f):
     _same(H.decode_fate(f.encode()), f)
 
 
+@settings(max_examples=100, deadline=None)
+@given(edge_logs())
+def test_edge_log_round_trip(g):
+    d = H.decode_edge_log(g.encode(), uav=g.batch.uav)
+    _same(d, g)
+    assert np.array_equal(d.modes, g.modes) and d.tick_seq == g.tick_seq and d.tele_bytes == g.tele_bytes
+
+
+def test_edge_log_rejects_bad_modes_and_another_uavs_batch():
+    batch = StateBatch(uav=2, seq=0, step0=0, n=2, p=np.zeros((3, 3)), v=np.zeros((3, 3)), u_hat=np.zeros((2, 3)),
+                       spikes=np.zeros(2, np.int64))
+    for modes in (np.array([0, len(MODES)]), np.array([0]), np.array([0.0, 1.0])):
+        with pytest.raises(ProtocolError, match="modes"):
+            H.EdgeLog(batch=batch, modes=modes)
+    payload = H.EdgeLog(batch=batch, modes=np.array([0, 2])).encode()
+    with pytest.raises(ProtocolError):
+        H.decode_edge_log(payload, uav=3)
+    assert H.decode_edge_log(payload, uav=2).batch.uav == 2
+
+
+def test_edge_ack_names():
+    assert H.uav_of_ack(H.edge_ack_name(7)) == 7
+    for name in ("edge-0", "edge-x", "edge7", "cloud-1", "edge-99999999", "edge-"):
+        assert H.uav_of_ack(name) is None
+
+
 # --------------------------------------------------------------------------- hostile input
 
 
@@ -121,13 +160,16 @@ def _valid_maps() -> dict[str, dict]:
                          raster_steps=np.array([1, 2], np.int32), raster_neurons=np.array([0, 3], np.int32),
                          stats={"accepted": 4})
     fate = H.FateNote(key=ref_key("default", 2), uav=2, kind="ref", seq=3, step=4, fate="delayed", release_step=6)
+    log = H.EdgeLog(batch=StateBatch(uav=2, seq=0, step0=3, n=1, p=np.zeros((2, 3)), v=np.zeros((2, 3)),
+                                     u_hat=np.zeros((1, 3)), spikes=np.zeros(1, np.int64)),
+                    modes=np.array([1]), tick_seq=4, tele_msgs=2, tele_bytes=400)
     unpack = lambda m: msgpack.unpackb(m.encode(), strict_map_key=False)  # noqa: E731
     return {"manifest": unpack(H.CloudManifest(1, 0, 5, {2: (0, 3)})), "cloud_record": unpack(rec),
-            "edge_summary": unpack(summ), "fate": unpack(fate)}
+            "edge_summary": unpack(summ), "fate": unpack(fate), "edge_log": unpack(log)}
 
 
 DECODER_BY_KIND = {"manifest": H.decode_manifest, "cloud_record": H.decode_cloud_record,
-                   "edge_summary": H.decode_edge_summary, "fate": H.decode_fate}
+                   "edge_summary": H.decode_edge_summary, "fate": H.decode_fate, "edge_log": H.decode_edge_log}
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
