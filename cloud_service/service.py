@@ -92,6 +92,7 @@ class CloudService(ServiceShell):
             for old in [s for s in per_uav if s < batch.seq - 16]:
                 del per_uav[old]
             self._notify_if_ready()
+        self._pump()
 
     def _notify_if_ready(self) -> None:
         """Wake the stepping thread once the telemetry it waits for is all here (not at every
@@ -107,6 +108,7 @@ class CloudService(ServiceShell):
         with self._cond:
             (self._alive.add if alive else self._alive.discard)(uav)
             self._notify_if_ready()
+        self._pump()
 
     # ------------------------------------------------------------------ stepping
 
@@ -116,11 +118,17 @@ class CloudService(ServiceShell):
             with self._cond:
                 self._state_fates[(note.uav, note.seq)] = note
                 self._notify_if_ready()
+            self._pump()
 
     def _have(self, uav: int, seq: int) -> bool:
         """The telemetry ``seq`` of ``uav`` is here, or its fate note, or the UAV is gone."""
         return (seq < 0 or seq in self._states.get(uav, {}) or (uav, seq) in self._state_fates
                 or uav not in self._alive)
+
+    def _ready(self, tick: protocol.Tick) -> bool:
+        """Whether `handle_tick` would not wait: all the telemetry the tick names is here (call with
+        ``_cond`` held)."""
+        return tick.stop or tick.seq <= self._last_tick or all(self._have(u, s) for u, s in tick.need_states.items())
 
     def _put(self, key: str, payload: bytes) -> None:
         self._out.append((key, payload))

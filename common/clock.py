@@ -16,11 +16,6 @@ numbers match the distributed fleet exactly.
 
 from __future__ import annotations
 
-import queue
-import threading
-from collections.abc import Callable
-
-from common.protocol import Tick
 from common.scenario import Schedule
 
 
@@ -55,15 +50,3 @@ def batch_plan(schedule: Schedule, steps: int, max_batch: int | None = None) -> 
         batches.append((k, n))
         k += n
     return batches
-
-
-def follow_ticks(ticks: queue.Queue, handle: Callable[[Tick], bool], stop: threading.Event) -> None:
-    """A service's lockstep loop: hand each tick from ``ticks`` (filled by the tick subscription)
-    to ``handle`` until it returns False (the stop tick) or ``stop`` is set."""
-    while not stop.is_set():
-        try:
-            tick = ticks.get(timeout=0.2)
-        except queue.Empty:
-            continue
-        if not handle(tick):
-            return

@@ -1,19 +1,33 @@
 """What the cloud and edge service shells share (the imperative shell around their cores).
 
 Decode statistics (every invalid payload counted, never raised in a callback), one condition for
-the services' explicit waits, the lockstep tick inbox, the realtime start signal, and the Zenoh
-resources the service declared and must undeclare so its process can exit.
+the services' explicit waits, the lockstep tick queue and who handles it (`ServiceShell._pump`),
+the realtime start signal, and the Zenoh resources the service declared and must undeclare so
+its process can exit.
+
+Lockstep, who steps: a tick is handled by the thread that made it *ready* (`ServiceShell._ready`:
+everything it waits for is here) -- the callback that delivered the last message it needed -- so
+the common case costs no hand-off to another thread: on a busy host each wake-up is a context
+switch and a GIL transfer, and they were a large part of the fleet's CPU. The service's own
+thread is a watchdog: a tick that stays not ready for ``STALL_S`` (a message that may never come,
+a peer gone) goes to the blocking path, the service's explicit waits with their timeouts. The
+order of ticks, and so the run, is the same whichever thread handles them.
 """
 
 from __future__ import annotations
 
-import queue
+import logging
 import threading
+import time
+from collections import deque
 
 from common import harness, protocol
-from common.clock import follow_ticks
 from common.protocol import DecodeStats
 from common.transport import Subscription, Token, Transport
+
+log = logging.getLogger("neurotwin.shell")
+
+STALL_S = 0.2  # a tick not ready this long is handed to the blocking path (which waits up to its timeout)
 
 
 class ServiceShell:
@@ -24,15 +38,24 @@ class ServiceShell:
         self.fleet = fleet
         self.stats = DecodeStats()
         self._cond = threading.Condition()
-        self._ticks: queue.Queue[protocol.Tick] = queue.Queue()
+        self._pending: deque[protocol.Tick] = deque()  # lockstep: ticks not yet handled, in order
+        self._pump_lock = threading.Lock()  # held by the one thread handling ticks
+        self._dirty = False  # something changed while another thread held the pump
+        self._inline = False  # lockstep running: callbacks handle ready ticks themselves
+        self._finished = threading.Event()  # the stop tick was handled (or handling failed)
+        self._failure: BaseException | None = None
+        self._head = (-1, 0.0)  # (seq, since when) of the first tick found not ready
         self._start: harness.RealtimeStart | None = None
         self._subs: list[Subscription] = []
         self._token: Token | None = None
 
     def _on_tick(self, key: str, payload: bytes) -> None:
         ticks = self.stats.decode(protocol.decode_ticks, payload)  # one tick or a bundle
-        for tick in ticks or ():
-            self._ticks.put(tick)
+        if ticks:
+            with self._cond:
+                self._pending.extend(ticks)
+                self._cond.notify_all()
+            self._pump()
 
     def _on_start(self, key: str, payload: bytes) -> None:
         start = self.stats.decode(harness.decode_start, payload)
@@ -52,9 +75,55 @@ class ServiceShell:
         """Process one tick; False at the stop tick."""
         raise NotImplementedError
 
+    def _ready(self, tick: protocol.Tick) -> bool:  # pragma: no cover - abstract
+        """Whether `handle_tick` would not wait for ``tick`` (called with ``_cond`` held)."""
+        raise NotImplementedError
+
     def run_lockstep(self, stop: threading.Event) -> None:
-        """Follow the clock until the stop tick or ``stop``."""
-        follow_ticks(self._ticks, self.handle_tick, stop)
+        """Follow the clock until the stop tick or ``stop``: callbacks handle the ticks they make
+        ready; this thread hands a stalled one to the blocking path. Re-raises a failure."""
+        self._inline = True
+        self._pump()
+        while not self._finished.wait(STALL_S / 2):
+            if stop.is_set():
+                break
+            self._pump(stalled_after=STALL_S)
+        if self._failure is not None:
+            raise self._failure
+
+    def _pump(self, stalled_after: float | None = None) -> None:
+        """Handle the queued ticks that are ready, in order, in the calling thread; with
+        ``stalled_after``, also a head tick that has not been ready for that long (blocking).
+        Call it after every change that can make a tick ready; it never blocks on another pump."""
+        if not self._inline:
+            return
+        self._dirty = True
+        while self._dirty and not self._finished.is_set():
+            self._dirty = False
+            if not self._pump_lock.acquire(blocking=False):
+                return  # the holder sees _dirty and looks again
+            try:
+                while True:
+                    with self._cond:
+                        if not self._pending:
+                            break
+                        tick = self._pending[0]
+                        if not self._ready(tick):
+                            if self._head[0] != tick.seq:
+                                self._head = (tick.seq, time.monotonic())
+                            if stalled_after is None or time.monotonic() - self._head[1] < stalled_after:
+                                break
+                        self._pending.popleft()
+                    if not self.handle_tick(tick):
+                        self._finished.set()
+                        return
+            except BaseException as exc:  # a callback thread must not die silently: the service's thread re-raises it
+                log.exception("%s: handling a tick failed", type(self).__name__)
+                self._failure = exc
+                self._finished.set()
+                return
+            finally:
+                self._pump_lock.release()
 
     def close(self) -> None:
         """Undeclare every subscription and the liveliness token (a process with a live callback

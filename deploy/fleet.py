@@ -155,6 +155,7 @@ class FleetRecorder:
     def __init__(self, transport: ZenohTransport, scenario: Scenario, fleet: str):
         n = scenario.n_uavs
         self.scenario = scenario
+        self.fleet = fleet
         self.record = FlightRecord(n=n, steps=scenario.steps, dt=scenario.dt)
         self.counters = LinkCounters(n)
         self.stats = DecodeStats()
@@ -203,8 +204,11 @@ class FleetRecorder:
 
     def _on_log(self, key: str, payload: bytes) -> None:
         """A flight-log chunk: the edge's per-step record, its telemetry counts and progress."""
-        chunk = self.stats.decode(harness.decode_edge_log, payload, uav=protocol.uav_id_from_key(key))
+        chunk = self.stats.decode(harness.decode_edge_log, payload)
         if chunk is None or chunk.batch.uav > self.scenario.n_uavs or chunk.batch.last_step > self.scenario.steps:
+            return
+        if key != harness.flight_log_key(self.fleet, chunk.batch.uav):
+            self.stats.reject(protocol.ProtocolError(f"UAV {chunk.batch.uav}'s log on {key[:80]}", "uav"))
             return
         b = chunk.batch
         i, k0, n = b.uav - 1, b.step0, b.n

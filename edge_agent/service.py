@@ -143,6 +143,7 @@ class EdgeService(ServiceShell):
             else:
                 self._refs[ref.step] = ref
             self._cond.notify_all()
+        self._pump()
 
     def _on_manifest(self, key: str, payload: bytes) -> None:
         manifest = self.stats.decode(harness.decode_manifest, payload)
@@ -150,6 +151,7 @@ class EdgeService(ServiceShell):
             with self._cond:
                 self._manifests[manifest.tick_seq] = manifest
                 self._cond.notify_all()
+            self._pump()
 
     def _on_fate(self, key: str, payload: bytes) -> None:
         note = self.stats.decode(harness.decode_fate, payload)
@@ -158,6 +160,7 @@ class EdgeService(ServiceShell):
                 self._fates[note.seq] = note
                 self._fate_steps[note.step] = note
                 self._cond.notify_all()
+            self._pump()
 
     def _on_cloud(self, key: str, alive: bool) -> None:
         with self._cond:
@@ -169,6 +172,7 @@ class EdgeService(ServiceShell):
             self._put_state(latest)
         if not alive:  # the clock now follows the edges' acks: say how far we got
             self._ack(self._done_tick)
+        self._pump()
 
     def _put_state(self, payload: bytes) -> None:
         """Put telemetry on the control link, counted for the flight log's bandwidth figures."""
@@ -183,6 +187,26 @@ class EdgeService(ServiceShell):
         if tick_seq >= 0:
             self.t.put(protocol.ack_key(self.fleet, harness.edge_ack_name(self.uav)),
                        protocol.Ack(name=harness.edge_ack_name(self.uav), tick_seq=tick_seq).encode())
+
+    # ------------------------------------------------------------------ lockstep: is a tick ready
+
+    def _ready(self, tick: protocol.Tick) -> bool:
+        """Whether `handle_tick` would not wait for ``tick`` (call with ``_cond`` held)."""
+        if tick.stop or tick.seq <= self._last_tick or (tick.active and self.uav not in tick.active):
+            return True
+        if tick.cloud_up and not self._cloud_gone:
+            manifest = self._manifests.get(tick.seq)
+            if manifest is None:
+                if not (self._fixed and is_fixed_send_step(self.scenario.schedule, tick.step0)
+                        and self._ref_settled(tick.step0)):
+                    return False
+            elif not all(self._ref_settled(s) for s in manifest.ref_steps.get(self.uav, ())):
+                return False
+        if self._fates:  # references the chaos layer delayed into this batch must be here
+            for k in range(tick.step0, tick.step0 + tick.n):
+                if not all(s in self._late or s in self._refused for s in self._delayed_due(k)):
+                    return False
+        return True
 
     # ------------------------------------------------------------------ stepping
 
