@@ -5,10 +5,17 @@ weights, filtered rates ``r`` -- which carry the current output ``u_hat = D r`` 
 counters, and the fixed D, M, theta), the plant state, the step and the last reference seq.
 It is written to a temporary file in the same folder, fsynced, then renamed over the old one, so
 a crash at any moment leaves either the old or the new checkpoint, never a torn file.
+
+`CheckpointWriter` does the writing on a background thread: the edge takes a snapshot (copies of
+a few small arrays) and flies on, instead of waiting for ``fsync`` -- 1 ms typically, tens of ms
+when the fleet's edges all checkpoint at the same step, and every edge's wait held up the whole
+lockstep fleet (flock6: ~0.8 s of its stepping time).
 """
 
 from __future__ import annotations
 
+import logging
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +27,60 @@ from edge_agent.agent import EdgeCore
 _PREFIX = "snn."
 
 
-def save_checkpoint(path: str | Path, core: EdgeCore, step: int, last_ref_seq: int) -> None:
-    """Write ``core``'s state at ``step`` to ``path`` atomically."""
-    path = Path(path)
-    arrays: dict[str, Any] = {_PREFIX + k: np.asarray(v) for k, v in core.snn.state_dict().items()}
-    arrays.update(p=core.p, v=core.v, step=np.int64(step), last_ref_seq=np.int64(last_ref_seq),
-                  uav=np.int64(core.uav_id))
-    write_atomic(path, lambda fh: np.savez(fh, **arrays))
+log = logging.getLogger("neurotwin.edge")
+
+
+def snapshot(core: EdgeCore, step: int, last_ref_seq: int) -> dict[str, np.ndarray]:
+    """Copies of everything a checkpoint of ``core`` at ``step`` holds (safe to write later)."""
+    arrays: dict[str, Any] = {_PREFIX + k: np.array(v, copy=True) for k, v in core.snn.state_dict().items()}
+    arrays.update(p=np.array(core.p, copy=True), v=np.array(core.v, copy=True), step=np.int64(step),
+                  last_ref_seq=np.int64(last_ref_seq), uav=np.int64(core.uav_id))
+    return arrays
+
+
+def write_snapshot(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write a `snapshot` to ``path`` atomically."""
+    write_atomic(Path(path), lambda fh: np.savez(fh, **arrays))
+
+
+class CheckpointWriter:
+    """Writes snapshots to one path on a background thread; the newest waiting snapshot wins (an
+    older one not yet written is skipped). `close` writes what is still waiting."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._cond = threading.Condition()
+        self._waiting: dict[str, np.ndarray] | None = None
+        self._closed = False
+        self.written = 0
+        self._thread = threading.Thread(target=self._run, name=f"checkpoint-{self.path.stem}", daemon=True)
+        self._thread.start()
+
+    def submit(self, arrays: dict[str, np.ndarray]) -> None:
+        with self._cond:
+            self._waiting = arrays
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._waiting is None and not self._closed:
+                    self._cond.wait()
+                arrays, self._waiting = self._waiting, None
+                if arrays is None:
+                    return
+            try:
+                write_snapshot(self.path, arrays)
+                self.written += 1
+            except OSError as e:  # a full disk must not stop the UAV: log, keep the older checkpoint
+                log.error("checkpoint %s not written: %s", self.path, e)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Write the waiting snapshot, if any, and stop the thread."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout_s)
 
 
 def load_checkpoint(path: str | Path, core: EdgeCore, keep_velocity: bool = False) -> dict[str, int]:

@@ -40,12 +40,12 @@ from common.scenario import Scenario
 from common.shell import ServiceShell
 from common.transport import Transport
 from edge_agent.agent import EdgeCore
-from edge_agent.checkpoint import PlantFile, load_checkpoint, save_checkpoint
+from edge_agent.checkpoint import CheckpointWriter, PlantFile, load_checkpoint, snapshot
 
 log = logging.getLogger("neurotwin.edge")
 
 LOG_CHUNK_STEPS = 250  # flight-log chunk size (harness traffic, sent to the recorder)
-CHECKPOINT_EVERY = 100  # steps between checkpoints
+CHECKPOINT_EVERY = 250  # steps between checkpoints (2.5 s of flight at dt = 0.01; each costs ~1.5 ms of CPU)
 WAIT_S = 10.0  # longest wait for a message the harness says must come (then step without it)
 CACHE_TICKS = 16  # telemetry kept for re-sending
 
@@ -92,6 +92,7 @@ class EdgeService(ServiceShell):
         self._raster_steps: list[np.ndarray] = []
         self._raster_neurons: list[np.ndarray] = []
         self._plant = PlantFile(f"{checkpoint}.plant") if checkpoint is not None else None
+        self._writer: CheckpointWriter | None = None
         if checkpoint is not None and Path(checkpoint).exists():
             info = load_checkpoint(checkpoint, self.core)
             self.resumed_from = info["step"]
@@ -336,7 +337,9 @@ class EdgeService(ServiceShell):
         if self._plant is not None:
             self._plant.save(core)
             if (end // CHECKPOINT_EVERY) > (step0 // CHECKPOINT_EVERY):
-                save_checkpoint(self.checkpoint, core, end, self._last_ref_seq)
+                if self._writer is None:
+                    self._writer = CheckpointWriter(self.checkpoint)
+                self._writer.submit(snapshot(core, end, self._last_ref_seq))
         return batch
 
     def run_realtime(self, stop: threading.Event) -> None:
@@ -378,6 +381,12 @@ class EdgeService(ServiceShell):
         self.t.put(harness.flight_log_key(self.fleet, self.uav), chunk.encode())
         self._log_seq += 1
         self._log_from = end
+
+    def close(self) -> None:
+        """Undeclare (see `ServiceShell.close`) and write the checkpoint still waiting, if any."""
+        super().close()
+        if self._writer is not None:
+            self._writer.close()
 
     def summary(self) -> harness.EdgeSummary:
         snn = self.core.snn
