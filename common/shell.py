@@ -98,11 +98,11 @@ class ServiceShell:
         if not self._inline:
             return
         self._dirty = True
-        while self._dirty and not self._finished.is_set():
-            self._dirty = False
+        while not self._finished.is_set():
             if not self._pump_lock.acquire(blocking=False):
                 return  # the holder sees _dirty and looks again
             try:
+                self._dirty = False  # cleared only by the holder, before it reads the state
                 while True:
                     with self._cond:
                         if not self._pending:
@@ -124,6 +124,8 @@ class ServiceShell:
                 return
             finally:
                 self._pump_lock.release()
+            if not self._dirty:
+                return
 
     def close(self) -> None:
         """Undeclare every subscription and the liveliness token (a process with a live callback

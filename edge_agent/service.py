@@ -130,6 +130,7 @@ class EdgeService(ServiceShell):
                     self._refused.add(ref.seq)
                     self._refused_steps.add(ref.step)
                     self._cond.notify_all()
+                self._pump()  # a refused reference settles a wait too
                 return
         with self._cond:
             note = self._fates.get(ref.seq)
@@ -138,9 +139,8 @@ class EdgeService(ServiceShell):
                     self.stats.reject(protocol.ProtocolError("old reference (seq not newer)", "seq"))
                     self._refused.add(ref.seq)  # a lockstep wait for this (delayed) reference is over
                     self._refused_steps.add(ref.step)
-                    self._cond.notify_all()
-                    return
-                self._late[ref.seq] = ref  # delayed: applied at its release step (lockstep), next step (realtime)
+                else:
+                    self._late[ref.seq] = ref  # delayed: applied at its release step (lockstep), next step (realtime)
             else:
                 self._refs[ref.step] = ref
             self._cond.notify_all()

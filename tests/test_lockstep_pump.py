@@ -16,6 +16,7 @@ from cloud_service.service import CloudService
 from common import auth, harness, protocol
 from common.clock import batch_plan
 from common.scenario import load_builtin
+from common.shell import ServiceShell
 from common.transport import LocalBus, LocalTransport
 from deploy.sim import run_sim
 from edge_agent import service as edge_service
@@ -146,3 +147,32 @@ def test_a_failure_on_a_callback_thread_is_raised_by_the_service_thread(monkeypa
     # cloud_up=False: ready at once, so the tick callback's thread steps it (and fails)
     bus.transport().put(protocol.tick_key(FLEET), protocol.Tick(seq=0, step0=0, n=1, cloud_up=False).encode())
     assert done.wait(5) and str(failure[0]) == "broken core"
+
+
+class _Racy(ServiceShell):
+    """A service whose tick 1 becomes ready -- and a callback pumps -- just after the pump's holder
+    found it not ready (the interleaving is replayed in the holder's own thread)."""
+
+    def __init__(self):
+        super().__init__(LocalBus().transport(), FLEET)
+        self.ready: set[int] = {0}
+        self.handled: list[int] = []
+        self._inline = True
+
+    def _ready(self, tick):
+        answer = tick.seq in self.ready
+        if not answer and tick.seq == 1 and 1 not in self.ready:
+            self.ready.add(1)  # a reference arrives now ...
+            self._pump()  # ... and its callback finds the pump held: it can only leave word
+        return answer
+
+    def handle_tick(self, tick):
+        self.handled.append(tick.seq)
+        return True
+
+
+def test_a_change_while_another_thread_holds_the_pump_is_not_lost():
+    racy = _Racy()
+    racy._pending.extend(protocol.Tick(seq=s, step0=s, n=1) for s in (0, 1))
+    racy._pump()
+    assert racy.handled == [0, 1]
