@@ -478,6 +478,9 @@ def run_fleet(
         final_members, _ = _members(rec, fleet, ids)
         recorder.wait(lambda: all(u in rec.summaries for u in final_members), STEP_TIMEOUT_S, procs,
                       "the edges' summaries")
+        # a death the run outlived is still an error: a killed process's token can vanish (its socket
+        # closed) a moment before its exit status is there, and the rest of a short run may not wait
+        procs.check()
         # the flight records: complete, or (after faults) as complete as they will get
         with contextlib.suppress(FleetError):
             recorder.wait(lambda: rec.cloud_steps >= steps and all(rec.log_steps[u] >= steps for u in final_members),
