@@ -8,7 +8,7 @@
 - `EdgeLog` (``sim/edge/<id>/log``): the edge's full per-step flight log in chunks (its states,
   outputs, spikes and modes, and the telemetry it put on the control link), while the control
   link (``uav/<id>/state``) carries only `telemetry` of each batch;
-- the edges' `common.protocol.Ack` (``sim/ack/edge-<id>``): an edge finished a tick -- sent only
+- the edges' `common.protocol.Ack` (``sim/edge/<id>/ack``): an edge finished a tick -- sent only
   while the cloud is down (while it is up, the cloud's manifest marks the fleet's progress);
 - `EdgeSummary` (``sim/edge/<id>/summary``): an edge's totals at the end of a run (spikes, ops,
   weight updates, rejections) and its spike raster.
@@ -219,17 +219,17 @@ def flight_log_key(fleet: str, uav: int | str) -> str:
     return sim_key(fleet, "edge", str(uav), "log")
 
 
+def edge_ack_key(fleet: str, uav: int | str) -> str:
+    """Harness key of an edge's `common.protocol.Ack` (``sim/edge/<id>/ack``, under the keys the
+    router's access control lets that edge put): it finished a tick, sent while the cloud is down."""
+    from common.protocol import sim_key
+
+    return sim_key(fleet, "edge", str(uav), "ack")
+
+
 def edge_ack_name(uav: int) -> str:
-    """The `common.protocol.Ack` name of an edge (key ``sim/ack/edge-<id>``)."""
+    """The name in an edge's `common.protocol.Ack`."""
     return f"edge-{uav}"
-
-
-def uav_of_ack(name: str) -> int | None:
-    """The UAV id of an edge's ack name, or None if ``name`` is not one."""
-    prefix, _, uav = name.partition("-")
-    if prefix != "edge" or not uav.isdigit() or len(uav) > 7:
-        return None
-    return int(uav) if 1 <= int(uav) <= MAX_UAV else None
 
 
 @dataclass(frozen=True, eq=False)

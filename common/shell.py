@@ -12,6 +12,11 @@ switch and a GIL transfer, and they were a large part of the fleet's CPU. The se
 thread is a watchdog: a tick that stays not ready for ``STALL_S`` (a message that may never come,
 a peer gone) goes to the blocking path, the service's explicit waits with their timeouts. The
 order of ticks, and so the run, is the same whichever thread handles them.
+
+Handling a batch inside a callback does not stall the session (DESIGN.md's hazard): zenoh-python
+runs each subscriber's callbacks on that subscriber's own Python thread (measured with 1.10: a
+callback sleeping 1 s on one subscriber did not delay another's), so only the same subscriber's
+next deliveries wait, and they are the ones that tick's handling would have waited for anyway.
 """
 
 from __future__ import annotations

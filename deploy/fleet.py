@@ -17,7 +17,7 @@ fork), waits for their liveliness tokens, then acts as the lockstep clock and th
   the edges' flight-log chunks, which carry the messages and bytes the edge put.
 - progress: tick ``j`` is done when the cloud's manifest of tick ``j+1`` is out (``sim/cloud/batch``:
   the cloud had every telemetry tick ``j+1`` names, so every edge had finished ``j``), or -- when
-  the cloud is down -- when every member's `Ack` (``sim/ack/edge-<id>``) or flight-log chunk says
+  the cloud is down -- when every member's `Ack` (``sim/edge/<id>/ack``) or flight-log chunk says
   it finished ``j``. The stop tick goes out with the last bundle, so the last tick is done when
   the edges' final log chunks are in.
 
@@ -172,7 +172,7 @@ class FleetRecorder:
         self.steps_done = 0
         self.subs = [
             transport.subscribe(harness.manifest_key(fleet), self._on_manifest),
-            transport.subscribe(protocol.ack_key(fleet, "*"), self._on_ack),
+            transport.subscribe(harness.edge_ack_key(fleet, "*"), self._on_ack),
             transport.subscribe(harness.flight_log_key(fleet, "*"), self._on_log),
             transport.subscribe(harness.cloud_record_key(fleet), self._on_cloud_record),
             transport.subscribe(harness.edge_summary_key(fleet, "*"), self._on_summary),
@@ -195,12 +195,20 @@ class FleetRecorder:
                 self.cond.notify_all()
 
     def _on_ack(self, key: str, payload: bytes) -> None:
+        """An edge finished a tick (sent while the cloud is down); its key names the edge."""
         ack = self.stats.decode(protocol.decode_ack, payload)
-        uav = None if ack is None else harness.uav_of_ack(ack.name)
-        if uav is not None and uav in self.edge_done:
-            with self.cond:
-                self.edge_done[uav] = max(self.edge_done[uav], ack.tick_seq)
-                self.cond.notify_all()
+        if ack is None:
+            return
+        digits = ack.name.removeprefix("edge-")
+        uav = int(digits) if digits.isdigit() and len(digits) < 8 else -1
+        if uav not in self.edge_done or ack.name != harness.edge_ack_name(uav) \
+                or key != harness.edge_ack_key(self.fleet, uav):
+            self.stats.reject(protocol.ProtocolError(f"ack {ack.name[:20]!r} on {key[:80]}: no edge of this fleet",
+                                                     "name"))
+            return
+        with self.cond:
+            self.edge_done[uav] = max(self.edge_done[uav], ack.tick_seq)
+            self.cond.notify_all()
 
     def _on_log(self, key: str, payload: bytes) -> None:
         """A flight-log chunk: the edge's per-step record, its telemetry counts and progress."""

@@ -186,7 +186,7 @@ class EdgeService(ServiceShell):
         """Tell the clock we finished tick ``tick_seq`` (harness traffic, sent only while the cloud
         is down: then no manifest of the cloud's marks the fleet's progress)."""
         if tick_seq >= 0:
-            self.t.put(protocol.ack_key(self.fleet, harness.edge_ack_name(self.uav)),
+            self.t.put(harness.edge_ack_key(self.fleet, self.uav),
                        protocol.Ack(name=harness.edge_ack_name(self.uav), tick_seq=tick_seq).encode())
 
     # ------------------------------------------------------------------ lockstep: is a tick ready

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common import harness as H
-from common.protocol import MAX_INT, MAX_UAV, MODES, ProtocolError, StateBatch, ref_key, state_key
+from common.protocol import MAX_INT, MAX_UAV, MODES, ProtocolError, StateBatch, key_intersects, ref_key, state_key
 from tests.helpers import msgpack_values
 
 DECODERS = [H.decode_manifest, H.decode_cloud_record, H.decode_edge_summary, H.decode_fate, H.decode_edge_log]
@@ -127,10 +127,13 @@ def test_edge_log_rejects_bad_modes_and_another_uavs_batch():
     assert H.decode_edge_log(payload, uav=2).batch.uav == 2
 
 
-def test_edge_ack_names():
-    assert H.uav_of_ack(H.edge_ack_name(7)) == 7
-    for name in ("edge-0", "edge-x", "edge7", "cloud-1", "edge-99999999", "edge-"):
-        assert H.uav_of_ack(name) is None
+def test_an_edges_ack_goes_where_the_routers_access_control_lets_it_put():
+    from deploy.certs import access_control
+
+    rules = {r["id"]: r for r in access_control([7])["rules"]}
+    allowed = rules["edge-7-send"]["key_exprs"]
+    assert any(key_intersects(k, H.edge_ack_key("f", 7)) for k in allowed)
+    assert not any(key_intersects(k, H.edge_ack_key("f", 8)) for k in allowed)
 
 
 # --------------------------------------------------------------------------- hostile input
