@@ -7,9 +7,11 @@ It is written to a temporary file in the same folder, fsynced, then renamed over
 a crash at any moment leaves either the old or the new checkpoint, never a torn file.
 
 `CheckpointWriter` does the writing on a background thread: the edge takes a snapshot (copies of
-a few small arrays) and flies on, instead of waiting for ``fsync`` -- 1 ms typically, tens of ms
-when the fleet's edges all checkpoint at the same step, and every edge's wait held up the whole
-lockstep fleet (flock6: ~0.8 s of its stepping time).
+a few small arrays) and flies on instead of waiting for the write and ``fsync`` (~1.5 ms of CPU a
+checkpoint, up to tens of ms of wall time when all of a fleet's edges checkpoint at the same step).
+Measured on flock6, the cost is mostly CPU, not the wait: checkpoints off saved ~0.8 s of stepping,
+the background thread alone nothing measurable; what helped was checkpointing less often
+(`edge_agent.service.CHECKPOINT_EVERY`).
 """
 
 from __future__ import annotations
