@@ -229,15 +229,21 @@ class CloudService(ServiceShell):
         that reference settles the edge's wait, so only the UAVs without one get their manifest
         (``sim/edge/<id>/batch``); an event schedule sends every member its manifest. The whole
         manifest also goes on ``sim/cloud/batch``: it marks the end of the cloud's batch for its
-        chaos link (delayed messages are released on the sender's progress) and for observers."""
+        chaos link (delayed messages are released on the sender's progress) and for observers; that
+        of the first tick of every tick bundle, and of a tick with none pending after it, also goes
+        on ``sim/cloud/progress`` for the clock (which needs no more)."""
         for uav in sorted(members):
             if early and uav in ref_steps:
                 continue
             mine = {uav: ref_steps[uav]} if uav in ref_steps else {}
             self._put(harness.edge_manifest_key(self.fleet, uav),
                       harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=tick.n, ref_steps=mine).encode())
-        self._put(harness.manifest_key(self.fleet),
-                  harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=tick.n, ref_steps=ref_steps).encode())
+        whole = harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=tick.n, ref_steps=ref_steps).encode()
+        self._put(harness.manifest_key(self.fleet), whole)
+        # the clock's progress report: at the first tick of every bundle, and whenever no tick is
+        # pending after this one (so the clock always knows where a cloud that waits for it is)
+        if tick.seq in self._heads or not self._pending:
+            self._put(harness.progress_key(self.fleet), whole)
 
     def flush_record(self) -> None:
         """Send the buffered per-step record (contiguous batches) as one `CloudRecord` chunk."""

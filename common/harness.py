@@ -53,6 +53,16 @@ def manifest_key(fleet: str) -> str:
     return sim_key(fleet, "cloud", "batch")
 
 
+def progress_key(fleet: str) -> str:
+    """Harness key of the cloud's progress (``sim/cloud/progress``): its manifest of the first tick
+    of every tick bundle it received and of any tick with none pending after it -- all the clock
+    needs; with nobody subscribed to every manifest on ``sim/cloud/batch``, Zenoh keeps those
+    off the network)."""
+    from common.protocol import sim_key
+
+    return sim_key(fleet, "cloud", "progress")
+
+
 def edge_manifest_key(fleet: str, uav: int | str) -> str:
     """Harness key of the cloud's manifest for one edge (``sim/edge/<id>/batch``): sent for a tick
     only when its references alone do not settle it (see `cloud_service.service`)."""

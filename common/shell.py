@@ -44,6 +44,7 @@ class ServiceShell:
         self.stats = DecodeStats()
         self._cond = threading.Condition()
         self._pending: deque[protocol.Tick] = deque()  # lockstep: ticks not yet handled, in order
+        self._heads: deque[int] = deque(maxlen=64)  # seqs of the first tick of the latest bundles received
         self._pump_lock = threading.Lock()  # held by the one thread handling ticks
         self._dirty = False  # something changed while another thread held the pump
         self._inline = False  # lockstep running: callbacks handle ready ticks themselves
@@ -58,6 +59,7 @@ class ServiceShell:
         ticks = self.stats.decode(protocol.decode_ticks, payload)  # one tick or a bundle
         if ticks:
             with self._cond:
+                self._heads.append(ticks[0].seq)
                 self._pending.extend(ticks)
                 self._cond.notify_all()
             self._pump()

@@ -15,8 +15,9 @@ fork), waits for their liveliness tokens, then acts as the lockstep clock and th
   stepping time). The control link is counted where it is sent: references (cloud -> edge) from
   the cloud's record, which carries each reference's payload size; telemetry (edge -> cloud) from
   the edges' flight-log chunks, which carry the messages and bytes the edge put.
-- progress: tick ``j`` is done when the cloud's manifest of tick ``j+1`` is out (``sim/cloud/batch``:
-  the cloud had every telemetry tick ``j+1`` names, so every edge had finished ``j``), or -- when
+- progress: tick ``j`` is done when the cloud's manifest of a tick after ``j`` is out (the cloud had
+  every telemetry that tick names, so every edge had finished ``j``; the cloud reports it once a
+  tick bundle, on ``sim/cloud/progress``, and the clock waits about once a bundle), or -- when
   the cloud is down -- when every member's `Ack` (``sim/edge/<id>/ack``) or flight-log chunk says
   it finished ``j``. The stop tick goes out with the last bundle, so the last tick is done when
   the edges' final log chunks are in.
@@ -162,6 +163,7 @@ class FleetRecorder:
         self.cond = threading.Condition()
         self.edge_done: dict[int, int] = dict.fromkeys(range(1, n + 1), -1)  # uav -> last tick it finished
         self.cloud_done = -1  # the last tick every edge the cloud waited for had finished
+        self.wake_at = -1  # a manifest wakes the waiting clock once cloud_done reaches this
         self.alive_changes = 0  # liveliness events seen (the clock looks for dead processes on a change)
         self.alive_before_router: set[str] = set()
         self.chaos_stats: dict[str, Any] = {}  # role -> chaos.commands.ChaosStats
@@ -171,7 +173,7 @@ class FleetRecorder:
         self.alive: set[str] = set()
         self.steps_done = 0
         self.subs = [
-            transport.subscribe(harness.manifest_key(fleet), self._on_manifest),
+            transport.subscribe(harness.progress_key(fleet), self._on_manifest),
             transport.subscribe(harness.edge_ack_key(fleet, "*"), self._on_ack),
             transport.subscribe(harness.flight_log_key(fleet, "*"), self._on_log),
             transport.subscribe(harness.cloud_record_key(fleet), self._on_cloud_record),
@@ -192,7 +194,8 @@ class FleetRecorder:
         if m is not None and m.tick_seq - 1 > self.cloud_done:
             with self.cond:
                 self.cloud_done = m.tick_seq - 1
-                self.cond.notify_all()
+                if self.cloud_done >= self.wake_at:  # else the clock is not waiting for this one
+                    self.cond.notify_all()
 
     def _on_ack(self, key: str, payload: bytes) -> None:
         """An edge finished a tick (sent while the cloud is down); its key names the edge."""
@@ -420,6 +423,7 @@ def run_fleet(
             batches = batch_plan(scenario.schedule, scenario.steps)
             ticks: list[protocol.Tick] = []
             members_of: list[list[int]] = []
+            unconfirmed: list[int] = []  # ticks passed without waiting for them (confirmed by the next wait)
 
             def send_ticks(first: int) -> None:
                 """(Re-)send the issued ticks from ``first`` on, in bundles."""
@@ -448,6 +452,16 @@ def run_fleet(
                         procs.stopping = True  # from here on a service exits 0 by itself
                     send_ticks(first)
 
+                # the clock waits for a tick only when it must: to issue the next bundle, to apply a
+                # fault, at the end, and once a bundle for the progress display; the ticks between
+                # are confirmed by the next wait (progress is monotonic). Each wait is a wake-up of
+                # this thread, which cost the fleet ~0.1-0.4 ms of CPU a batch when it was every tick.
+                unconfirmed.append(j)
+                issue_next = len(members_of) < len(batches) and len(ticks) < j + 1 + TICK_WINDOW
+                fault_due = bool(faults) and faults[0].step <= k0 + n
+                if not (issue_next or fault_due or j == len(batches) - 1 or j % TICK_BUNDLE == 0):
+                    continue
+
                 def done(j: int = j) -> bool:
                     if rec.cloud_done >= j:  # the cloud had every telemetry of tick j it waited for
                         return True
@@ -457,6 +471,7 @@ def run_fleet(
                                for u in members_of[j])
 
                 waited = 0.0
+                rec.wake_at = j
                 while True:  # a lost tick (router restart) is re-sent; services answer a repeat
                     try:
                         recorder.wait(done, RESEND_S, procs, f"tick {j}")
@@ -465,7 +480,13 @@ def run_fleet(
                         if "timed out" not in str(exc) or waited >= STEP_TIMEOUT_S:
                             raise FleetError(f"{exc} (steps {k0}..{k0 + n - 1}, waited {waited:g} s)") from None
                         waited += RESEND_S
-                        send_ticks(j)
+                        send_ticks(unconfirmed[0])
+                rec.wake_at = -1
+                confirmed, unconfirmed = unconfirmed, []
+                if on_batch is not None:
+                    for c in confirmed[:-1]:
+                        recorder.steps_done = sum(batches[c])
+                        on_batch(recorder.steps_done, recorder)
                 recorder.steps_done = k0 + n
                 while faults and faults[0].step <= k0 + n:
                     fault = faults.pop(0)
@@ -489,10 +510,14 @@ def run_fleet(
         # a death the run outlived is still an error: a killed process's token can vanish (its socket
         # closed) a moment before its exit status is there, and the rest of a short run may not wait
         procs.check()
-        # the flight records: complete, or (after faults) as complete as they will get
-        with contextlib.suppress(FleetError):
+        # the flight records: complete, or (after faults) as complete as they will get; a death seen
+        # meanwhile is still an error (only the timeout is not)
+        try:
             recorder.wait(lambda: rec.cloud_steps >= steps and all(rec.log_steps[u] >= steps for u in final_members),
                           1.0 if applied else STEP_TIMEOUT_S, procs, "the flight records")
+        except FleetError as exc:
+            if "timed out" not in str(exc):
+                raise
         with rec.cond:
             short = {u: rec.log_steps[u] for u in final_members if rec.log_steps[u] < steps}
             cloud_short = rec.cloud_steps < steps

@@ -68,3 +68,33 @@ def test_event_schedule_sends_every_member_its_manifest_after_the_batch():
     last_ref = max(i for i, (k, _) in enumerate(seen) if k.endswith("/ref"))
     first_manifest = min(i for i, (k, _) in enumerate(seen) if "/batch" in k)
     assert last_ref < first_manifest  # the manifests come once the batch's references are out
+
+
+def test_progress_goes_to_the_clock_once_a_bundle_and_when_the_cloud_caught_up():
+    """``sim/cloud/progress`` carries the manifest of the first tick of every bundle and of a tick
+    with none pending after it: the clock learns where a waiting cloud is, and no more."""
+    sc = load_builtin("flock6").with_steps(60)
+    bus = LocalBus()
+    cloud = CloudService(bus.transport(), sc, fleet=FLEET)
+    progress: list[int] = []
+    bus.transport().subscribe(harness.progress_key(FLEET), lambda k, p: progress.append(
+        harness.decode_manifest(p).tick_seq))
+    cloud._alive = set(sc.uav_ids)
+    cloud._inline = True  # lockstep: callbacks handle the ticks they make ready
+
+    def bundle(seqs):
+        ticks = tuple(protocol.Tick(seq=s, step0=s, n=1, active=sc.uav_ids,
+                                    need_states={u: s - 1 for u in sc.uav_ids} if s else {}) for s in seqs)
+        cloud._on_tick(protocol.tick_key(FLEET), protocol.TickBundle(ticks).encode())
+
+    for seq in range(6):  # the telemetry ticks 1..6 need, except tick 7's
+        for uav in sc.uav_ids:
+            _telemetry(cloud, uav, seq, seq + 1)
+    bundle(range(0, 4))
+    assert progress == [0, 3]  # the bundle's first tick, and the last: nothing pending after it
+    bundle(range(4, 8))
+    assert progress == [0, 3, 4]  # tick 7 waits for telemetry 6: tick 6 had 7 pending after it
+    for uav in sc.uav_ids:
+        _telemetry(cloud, uav, 6, 7)
+    assert cloud._last_tick == 7
+    assert progress == [0, 3, 4, 7]

@@ -5,7 +5,7 @@ client in this process can put anything anywhere. While a short flock6 runs, it 
 expression of the fleet with
 
 - garbage bytes (random, truncated msgpack, wrong kinds) on ``uav/*/ref``, ``uav/*/state``,
-  ``sim/tick``, ``sim/cloud/batch``, ``sim/cloud/record``, ``sim/edge/*/log|summary``,
+  ``sim/tick``, ``sim/cloud/batch|progress``, ``sim/cloud/record``, ``sim/edge/*/log|summary``,
   ``sim/fate`` and ``scenario`` (plus queries on ``scenario``);
 - well-formed but hostile references: NaN and huge ``u``, the wrong UAV for the key, unsigned,
   a forged MAC on a future step (the real attack: commanding a UAV), replays of references
@@ -152,7 +152,8 @@ class Flood:
 
     def _run(self) -> None:
         r = self.rng
-        garbage_keys = [P.tick_key(FLEET), harness.manifest_key(FLEET), harness.edge_manifest_key(FLEET, 1),
+        garbage_keys = [P.tick_key(FLEET), harness.manifest_key(FLEET), harness.progress_key(FLEET),
+                        harness.edge_manifest_key(FLEET, 1),
                         harness.cloud_record_key(FLEET),
                         harness.flight_log_key(FLEET, 1), harness.edge_summary_key(FLEET, 2), harness.fate_key(FLEET),
                         P.scenario_key(FLEET), P.chaos_key(FLEET, "cmd")]
@@ -173,7 +174,8 @@ class Flood:
                 kind, payload = self._hostile_state(uav)
                 self.put(f"state/{kind}", P.state_key(FLEET, uav), payload)
             elif self.manifests and len(self.manifests) > 3 and r.random() < 0.5:
-                key = harness.manifest_key(FLEET) if r.random() < 0.5 else harness.edge_manifest_key(FLEET, uav)
+                key = r.choice([harness.manifest_key(FLEET), harness.progress_key(FLEET),
+                                harness.edge_manifest_key(FLEET, uav)])
                 self.put("manifest/old_replay", key, self.manifests[0])
             else:
                 self.put("scenario/get", P.scenario_key(FLEET), self.garbage())
