@@ -89,7 +89,7 @@ class EdgeService(ServiceShell):
         self._log_modes = np.zeros(steps, dtype=np.uint8)
         self._log_from = 0  # first step not yet sent in a flight-log chunk
         self._log_seq = 0
-        self._raster_steps: list[np.ndarray] = []
+        self._raster_steps: list[tuple[int, int]] = []  # (step, spikes) of every step with spikes
         self._raster_neurons: list[np.ndarray] = []
         self._plant = PlantFile(f"{checkpoint}.plant") if checkpoint is not None else None
         self._writer: CheckpointWriter | None = None
@@ -296,8 +296,8 @@ class EdgeService(ServiceShell):
             k = step0 + j
             if pace is not None:
                 pace(k)
-            with self._cond:
-                self._step = k
+            # one atomic store (no lock): a callback reading it under _cond sees k or k - 1 either way
+            self._step = k
             candidates = refs_for(k)
             ref = max(candidates, key=lambda r: r.seq) if candidates else None
             u = None
@@ -309,8 +309,8 @@ class EdgeService(ServiceShell):
             spikes[j] = es.spikes
             modes.append(MODE_CODES[es.mode])
             if es.spikes:
-                self._raster_steps.append(np.full(len(es.fired), k, dtype=np.int32))
-                self._raster_neurons.append(np.asarray(es.fired, dtype=np.int32))
+                self._raster_steps.append((k, es.spikes))
+                self._raster_neurons.append(np.asarray(es.fired, dtype=np.int32))  # a copy (int64 -> int32)
         end = step0 + n
         with self._cond:
             self._step = end
@@ -390,7 +390,8 @@ class EdgeService(ServiceShell):
 
     def summary(self) -> harness.EdgeSummary:
         snn = self.core.snn
-        steps = np.concatenate(self._raster_steps) if self._raster_steps else np.zeros(0, np.int32)
+        steps = np.repeat(np.array([k for k, _ in self._raster_steps], dtype=np.int32),
+                          [count for _, count in self._raster_steps])
         neurons = np.concatenate(self._raster_neurons) if self._raster_neurons else np.zeros(0, np.int32)
         return harness.EdgeSummary(
             uav=self.uav, neurons=self.scenario.snn.neurons, spikes=snn.spikes_total,
