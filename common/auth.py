@@ -21,7 +21,6 @@ the 4-byte ``"mac"`` map key and a 2 + 16 byte msgpack bin.
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import hmac
 import os
@@ -107,9 +106,8 @@ def mac_of(ref: Reference, key: bytes) -> bytes:
 
 def sign(ref: Reference, key: bytes) -> Reference:
     """``ref`` with its ``mac`` set (a new frozen `Reference`; fields already validated)."""
-    signed = copy.copy(ref)  # shares the validated read-only arrays; no re-validation
-    object.__setattr__(signed, "mac", mac_of(ref, key))
-    return signed
+    # shares the validated read-only arrays; no re-validation (a MAC_BYTES bytes mac is valid)
+    return type(ref)._from_checked({**ref.__dict__, "mac": mac_of(ref, key)})
 
 
 def verify(ref: Reference, key: bytes) -> bool:

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from common.protocol import (
+    MAX_INT,
     MAX_PAYLOAD_BYTES,
     MAX_UAV,
     MODES,
@@ -34,11 +35,14 @@ from common.protocol import (
     StateBatch,
     _bin,
     _int,
+    _int_array_fast,
     _Message,
     _pack,
     _set,
+    _str,
     _unpack,
     decode_state,
+    uav_id_from_key,
 )
 
 _F8 = np.dtype("<f8")
@@ -81,7 +85,12 @@ def _ref_steps(x: Any) -> Mapping[int, tuple[int, ...]]:
         uav = _int("ref_steps.key", k, 1, MAX_UAV)
         if not isinstance(steps, list | tuple):
             raise ProtocolError("must be a list of steps", f"ref_steps[{uav}]")
-        out[uav] = tuple(_int(f"ref_steps[{uav}]", s, 0) for s in steps)
+        for s in steps:  # fast path: plain ints in range; the general form below gives the precise error
+            if not (type(s) is int and 0 <= s <= MAX_INT):
+                out[uav] = tuple(_int(f"ref_steps[{uav}]", s, 0) for s in steps)
+                break
+        else:
+            out[uav] = tuple(steps)
     return MappingProxyType(out)
 
 
@@ -94,11 +103,10 @@ class CloudManifest(_Message):
     n: int
     ref_steps: Mapping[int, tuple[int, ...]]
 
-    def __post_init__(self) -> None:
-        _set(self, "tick_seq", _int("tick_seq", self.tick_seq, 0))
-        _set(self, "step0", _int("step0", self.step0, 0))
-        _set(self, "n", _int("n", self.n, 0, MAX_STEPS_PER_BATCH))
-        _set(self, "ref_steps", _ref_steps(self.ref_steps))
+    @staticmethod
+    def _check(tick_seq: Any, step0: Any, n: Any, ref_steps: Any) -> dict[str, Any]:
+        return {"tick_seq": _int("tick_seq", tick_seq, 0), "step0": _int("step0", step0, 0),
+                "n": _int("n", n, 0, MAX_STEPS_PER_BATCH), "ref_steps": _ref_steps(ref_steps)}
 
     def encode(self) -> bytes:
         return _pack({"v": SCHEMA_VERSION, "k": "manifest", "tick_seq": self.tick_seq, "step0": self.step0,
@@ -107,7 +115,8 @@ class CloudManifest(_Message):
 
 def decode_manifest(payload: bytes) -> CloudManifest:
     m = _unpack(payload, "manifest", ("tick_seq", "step0", "n", "ref_steps"))
-    return CloudManifest(tick_seq=m["tick_seq"], step0=m["step0"], n=m["n"], ref_steps=m["ref_steps"])
+    return CloudManifest._from_checked(CloudManifest._check(tick_seq=m["tick_seq"], step0=m["step0"], n=m["n"],
+                                                            ref_steps=m["ref_steps"]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,12 +158,12 @@ def decode_cloud_record(payload: bytes) -> CloudRecord:
     uavs = _int("uavs", m["uavs"], 1, MAX_UAV)
     return CloudRecord(
         tick_seq=_int("tick_seq", m["tick_seq"], 0), step0=_int("step0", m["step0"], 0), n=n, uavs=uavs,
-        u=_bin("u", m["u"], _F8, n * uavs * 3).reshape(n, uavs, 3),
-        targets=_bin("targets", m["targets"], _F8, n * uavs * 3).reshape(n, uavs, 3),
-        twin_p=_bin("twin_p", m["twin_p"], _F8, (n + 1) * uavs * 3).reshape(n + 1, uavs, 3),
-        twin_v=_bin("twin_v", m["twin_v"], _F8, (n + 1) * uavs * 3).reshape(n + 1, uavs, 3),
-        sent=_bin("sent", m["sent"], _U1, n * uavs).reshape(n, uavs).astype(bool),
-        ref_bytes=_ref_bytes(_bin("ref_bytes", m["ref_bytes"], _I4, n * uavs).reshape(n, uavs)),
+        u=_bin("u", m["u"], _F8, n, uavs, 3),
+        targets=_bin("targets", m["targets"], _F8, n, uavs, 3),
+        twin_p=_bin("twin_p", m["twin_p"], _F8, n + 1, uavs, 3),
+        twin_v=_bin("twin_v", m["twin_v"], _F8, n + 1, uavs, 3),
+        sent=_bin("sent", m["sent"], _U1, n, uavs).astype(bool),
+        ref_bytes=_ref_bytes(_bin("ref_bytes", m["ref_bytes"], _I4, n, uavs)),
     )
 
 
@@ -249,17 +258,12 @@ class EdgeLog(_Message):
     tele_msgs: int = 0
     tele_bytes: int = 0
 
-    def __post_init__(self) -> None:
-        if not isinstance(self.batch, StateBatch):
+    @staticmethod
+    def _check(batch: Any, modes: Any, tick_seq: Any, tele_msgs: Any, tele_bytes: Any) -> dict[str, Any]:
+        if not isinstance(batch, StateBatch):
             raise ProtocolError("must be a StateBatch", "batch")
-        modes = np.asarray(self.modes)
-        if modes.shape != (self.batch.n,) or (modes.size and (modes.dtype.kind not in "iu" or modes.min() < 0
-                                                            or modes.max() >= len(MODES))):
-            raise ProtocolError(f"must be {self.batch.n} mode codes in [0, {len(MODES)})", "modes")
-        _set(self, "modes", modes.astype(_U1))
-        _set(self, "tick_seq", _int("tick_seq", self.tick_seq, -1))
-        _set(self, "tele_msgs", _int("tele_msgs", self.tele_msgs, 0))
-        _set(self, "tele_bytes", _int("tele_bytes", self.tele_bytes, 0))
+        return {"batch": batch, "modes": _modes(modes, batch.n), "tick_seq": _int("tick_seq", tick_seq, -1),
+                "tele_msgs": _int("tele_msgs", tele_msgs, 0), "tele_bytes": _int("tele_bytes", tele_bytes, 0)}
 
     def encode(self) -> bytes:
         return _pack({"v": SCHEMA_VERSION, "k": "edge_log", "batch": self.batch.encode(),
@@ -273,8 +277,23 @@ def decode_edge_log(payload: bytes, uav: int | None = None) -> EdgeLog:
     if not isinstance(m["batch"], bytes):
         raise ProtocolError("must be an encoded StateBatch (msgpack bin)", "batch")
     batch = decode_state(m["batch"], uav=uav)
-    return EdgeLog(batch=batch, modes=_bin("modes", m["modes"], _U1, batch.n), tick_seq=m["tick_seq"],
-                   tele_msgs=m["tele_msgs"], tele_bytes=m["tele_bytes"])
+    return EdgeLog._from_checked(EdgeLog._check(batch=batch, modes=_bin("modes", m["modes"], _U1, batch.n),
+                                                tick_seq=m["tick_seq"], tele_msgs=m["tele_msgs"],
+                                                tele_bytes=m["tele_bytes"]))
+
+
+def _modes(x: Any, n: int) -> np.ndarray:
+    """``n`` mode codes (`common.records.MODE_CODES`) as a read-only ``u1`` array."""
+    fast = _int_array_fast(x, (n,), _U1, 0, len(MODES) - 1)
+    if fast is not None:
+        return fast
+    modes = np.asarray(x)
+    if modes.shape != (n,) or (modes.size and (modes.dtype.kind not in "iu" or modes.min() < 0
+                                               or modes.max() >= len(MODES))):
+        raise ProtocolError(f"must be {n} mode codes in [0, {len(MODES)})", "modes")
+    modes = modes.astype(_U1)
+    modes.setflags(write=False)
+    return modes
 
 
 def telemetry(uav: int, seq: int, step0: int, p: np.ndarray, v: np.ndarray, u_hat: np.ndarray, spikes: np.ndarray,
@@ -285,9 +304,12 @@ def telemetry(uav: int, seq: int, step0: int, p: np.ndarray, v: np.ndarray, u_ha
     batch's sequence number. The cloud re-anchors its twin to the final row; the full per-step log
     goes to the harness. The sim and the edge service both build it here."""
     end = step0 + len(u_hat)
-    return StateBatch(uav=uav, seq=seq, step0=end - 1, n=1, p=p[-2:], v=v[-2:], u_hat=u_hat[-1:],
-                      spikes=np.asarray(spikes[-1:], dtype=np.int64), weight_updates=weight_updates, mode=mode,
-                      ref_seq=ref_seq, rejected=rejected)
+    last = spikes[-1:]
+    if type(last) is not np.ndarray or last.dtype.kind not in "iu":  # (an integer array is copied by the check)
+        last = np.asarray(last, dtype=np.int64)
+    return StateBatch._from_checked(StateBatch._check(
+        uav=uav, seq=seq, step0=end - 1, n=1, p=p[-2:], v=v[-2:], u_hat=u_hat[-1:], spikes=last,
+        weight_updates=weight_updates, mode=mode, ref_seq=ref_seq, rejected=rejected))
 
 
 # --------------------------------------------------------------------------- chaos fate notes
@@ -324,25 +346,26 @@ class FateNote(_Message):
     fate: str
     release_step: int = -1
 
-    def __post_init__(self) -> None:
-        from common.protocol import _str, uav_id_from_key
-
-        if not isinstance(self.key, str) or not 1 <= len(self.key) <= MAX_KEY:
+    @staticmethod
+    def _check(key: Any, uav: Any, kind: Any, seq: Any, step: Any, fate: Any, release_step: Any) -> dict[str, Any]:
+        if not isinstance(key, str) or not 1 <= len(key) <= MAX_KEY:
             raise ProtocolError(f"must be a key of 1..{MAX_KEY} characters", "key")
-        _set(self, "uav", _int("uav", self.uav, 1, MAX_UAV))
-        if uav_id_from_key(self.key) != self.uav:
-            raise ProtocolError(f"key {self.key[:80]!r} is not a key of UAV {self.uav}", "key")
-        _set(self, "kind", _str("kind", self.kind, ("ref", "state")))
-        if not self.key.endswith("/" + self.kind):
-            raise ProtocolError(f"key must end with /{self.kind}", "key")
-        _set(self, "seq", _int("seq", self.seq, 0))
-        _set(self, "step", _int("step", self.step, 0))
-        _set(self, "fate", _str("fate", self.fate, FATES))
-        _set(self, "release_step", _int("release_step", self.release_step, -1))
-        if (self.fate == "delayed") != (self.release_step >= 0):
+        uav = _int("uav", uav, 1, MAX_UAV)
+        if uav_id_from_key(key) != uav:
+            raise ProtocolError(f"key {key[:80]!r} is not a key of UAV {uav}", "key")
+        kind = _str("kind", kind, ("ref", "state"))
+        if not key.endswith("/" + kind):
+            raise ProtocolError(f"key must end with /{kind}", "key")
+        seq = _int("seq", seq, 0)
+        step = _int("step", step, 0)
+        fate = _str("fate", fate, FATES)
+        release_step = _int("release_step", release_step, -1)
+        if (fate == "delayed") != (release_step >= 0):
             raise ProtocolError("must be >= 0 exactly when fate is 'delayed'", "release_step")
-        if self.fate == "delayed" and self.release_step < self.step:
-            raise ProtocolError(f"must be >= step {self.step} (got {self.release_step})", "release_step")
+        if fate == "delayed" and release_step < step:
+            raise ProtocolError(f"must be >= step {step} (got {release_step})", "release_step")
+        return {"key": key, "uav": uav, "kind": kind, "seq": seq, "step": step, "fate": fate,
+                "release_step": release_step}
 
     def encode(self) -> bytes:
         return _pack({"v": SCHEMA_VERSION, "k": "fate", "key": self.key, "uav": self.uav, "kind": self.kind,
@@ -352,8 +375,8 @@ class FateNote(_Message):
 def decode_fate(payload: bytes) -> FateNote:
     """Decode a `FateNote`."""
     m = _unpack(payload, "fate", ("key", "uav", "kind", "seq", "step", "fate", "release_step"))
-    return FateNote(key=m["key"], uav=m["uav"], kind=m["kind"], seq=m["seq"], step=m["step"], fate=m["fate"],
-                    release_step=m["release_step"])
+    return FateNote._from_checked(FateNote._check(key=m["key"], uav=m["uav"], kind=m["kind"], seq=m["seq"],
+                                                  step=m["step"], fate=m["fate"], release_step=m["release_step"]))
 
 
 # --------------------------------------------------------------------------- realtime start

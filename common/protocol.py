@@ -22,6 +22,7 @@ same validation, so a message that exists is a valid message. Services that must
 
 from __future__ import annotations
 
+import math
 import re
 import threading
 from collections import Counter
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 from dataclasses import field as dc_field
 from functools import lru_cache
 from types import MappingProxyType
-from typing import Any, TypeVar
+from typing import Any, Self, TypeVar
 
 import msgpack
 import numpy as np
@@ -48,6 +49,8 @@ MODES = ("track", "hold", "failsafe")
 
 _F8 = np.dtype("<f8")
 _I4 = np.dtype("<i4")
+_I4_MAX = int(np.iinfo(_I4).max)
+_SMALL = 64  # arrays up to this size are range-checked through tolist (cheaper than numpy reductions)
 _FLEET_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
@@ -208,6 +211,14 @@ def _int(field: str, x: Any, lo: int, hi: int = MAX_INT) -> int:
     return x
 
 
+def _bool(field: str, x: Any) -> bool:
+    if x is True or x is False:
+        return x
+    if not isinstance(x, bool | np.bool_):
+        raise ProtocolError(f"must be a bool (got {type(x).__name__})", field)
+    return bool(x)
+
+
 def _str(field: str, x: Any, allowed: tuple[str, ...] | None = None) -> str:
     if not isinstance(x, str):
         raise ProtocolError(f"must be a string (got {type(x).__name__})", field)
@@ -221,6 +232,15 @@ def _str(field: str, x: Any, allowed: tuple[str, ...] | None = None) -> str:
 def _floats(field: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
     """A read-only ``<f8`` array of ``shape`` that nothing else can change (a copy, or a decoded
     view of immutable payload bytes), with finite entries, |x| <= MAX_ABS."""
+    if type(x) is np.ndarray and x.dtype == _F8 and x.shape == shape and x.size <= _SMALL:
+        # fast path (the common case): a small array whose sum(|x|) is at most MAX_ABS / 2, which bounds
+        # every |x| whatever the rounding and fails for NaN and inf; else the precise checks below
+        kept = _views_bytes(x)
+        a = x if kept else x.copy()
+        if sum(map(abs, a.ravel().tolist())) <= MAX_ABS / 2:
+            if not kept:
+                a.setflags(write=False)
+            return a
     if type(x) is np.ndarray and x.dtype == _F8 and _views_bytes(x):
         return _check_floats(field, x, shape)  # decoded: a view of the immutable payload, no copy needed
     if isinstance(x, bytes | bytearray | memoryview | str):
@@ -234,7 +254,8 @@ def _floats(field: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
 
 def _views_bytes(a: np.ndarray) -> bool:
     """Whether ``a`` is a view of an immutable ``bytes`` object (a decoded payload): such an array
-    can be kept as it is -- nobody can change it."""
+    can be kept as it is -- nobody can change it (it is read-only, and numpy refuses to make it
+    writeable)."""
     base = a.base
     while isinstance(base, np.ndarray):
         base = base.base
@@ -245,7 +266,7 @@ def _check_floats(field: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarr
     if a.shape != shape:
         raise ProtocolError(f"shape must be {shape} (got {a.shape})", field)
     # one pass: NaN fails every comparison, so this also rejects NaN and inf
-    if a.size <= 64:
+    if a.size <= _SMALL:
         ok = all(-MAX_ABS <= x <= MAX_ABS for x in a.ravel().tolist())
     else:
         ok = bool(a.max() <= MAX_ABS) and bool(a.min() >= -MAX_ABS)
@@ -259,6 +280,9 @@ def _check_floats(field: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarr
 
 def _ints(field: str, x: Any, n: int) -> np.ndarray:
     """A read-only ``<i4`` array of length ``n`` with entries >= 0."""
+    a = _int_array_fast(x, (n,), _I4, 0, _I4_MAX)
+    if a is not None:
+        return a
     if isinstance(x, bytes | bytearray | memoryview | str):
         raise ProtocolError("must be an array of integers, not bytes/str", field)
     try:
@@ -276,12 +300,35 @@ def _ints(field: str, x: Any, n: int) -> np.ndarray:
     return a
 
 
-def _bin(field: str, x: Any, dtype: np.dtype, count: int) -> np.ndarray:
+def _in_range(a: np.ndarray, lo: int, hi: int) -> bool:
+    """Whether every entry of the integer array ``a`` is in [lo, hi]."""
+    if a.size <= _SMALL:
+        xs = a.ravel().tolist()
+        return not xs or (lo <= min(xs) and max(xs) <= hi)
+    return bool(a.min() >= lo) and bool(a.max() <= hi)
+
+
+def _int_array_fast(x: Any, shape: tuple[int, ...], dtype: np.dtype, lo: int, hi: int) -> np.ndarray | None:
+    """Fast path of an integer array check: ``x`` as a read-only array of ``dtype`` if it already is
+    an integer ndarray of ``shape`` with entries in [lo, hi] (copied unless it is a ``dtype`` view
+    of immutable bytes); None otherwise, for the caller's precise checks."""
+    if type(x) is not np.ndarray or x.shape != shape or x.dtype.kind not in "iu" or not _in_range(x, lo, hi):
+        return None
+    if x.dtype == dtype and _views_bytes(x):
+        return x  # decoded: a read-only view of the immutable payload
+    a = x.astype(dtype)
+    a.setflags(write=False)
+    return a
+
+
+def _bin(field: str, x: Any, dtype: np.dtype, *shape: int) -> np.ndarray:
+    """A read-only array of ``dtype`` and ``shape``, a view of the msgpack bin ``x`` of exactly that size."""
+    count = math.prod(shape)
     if not isinstance(x, bytes):
         raise ProtocolError(f"must be msgpack bin (got {type(x).__name__})", field)
     if len(x) != count * dtype.itemsize:
         raise ProtocolError(f"expected {count} x {dtype.str} = {count * dtype.itemsize} bytes (got {len(x)})", field)
-    return np.frombuffer(x, dtype=dtype)
+    return np.ndarray(shape, dtype, x)
 
 
 def _unpack(payload: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
@@ -291,7 +338,7 @@ def _unpack(payload: Any, kind: str, required: tuple[str, ...], optional: tuple[
 
 def _load(payload: Any) -> Any:
     """msgpack-decode a payload of at most ``MAX_PAYLOAD_BYTES`` (any object; not yet checked)."""
-    if isinstance(payload, bytearray | memoryview):
+    if type(payload) is not bytes and isinstance(payload, bytearray | memoryview):
         payload = bytes(payload)
     if not isinstance(payload, bytes):
         raise ProtocolError(f"must be bytes (got {type(payload).__name__})")
@@ -305,6 +352,11 @@ def _load(payload: Any) -> Any:
 
 def _check_map(obj: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
     """``obj`` must be a map of ``kind`` (schema version, kind) with exactly the given fields."""
+    if type(obj) is dict and type(obj.get("v")) is int and obj["v"] == SCHEMA_VERSION and obj.get("k") == kind:
+        needed, allowed = _field_sets(required, optional)
+        keys = obj.keys()
+        if keys >= needed and keys <= allowed:  # fast path; the checks below give the precise error
+            return obj
     if not isinstance(obj, dict):
         raise ProtocolError(f"not a msgpack map (got {type(obj).__name__})")
     if "v" not in obj:
@@ -323,12 +375,38 @@ def _check_map(obj: Any, kind: str, required: tuple[str, ...], optional: tuple[s
     return obj
 
 
+@lru_cache(maxsize=128)
+def _field_sets(required: tuple[str, ...], optional: tuple[str, ...]) -> tuple[frozenset[str], frozenset[str]]:
+    """The keys a map must have, and the keys it may have."""
+    needed = frozenset(("v", "k", *required))
+    return needed, needed | frozenset(optional)
+
+
 def _pack(obj: dict) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
 class _Message:
-    """Equality and hash by encoded bytes (bit-exact for arrays)."""
+    """Equality and hash by encoded bytes (bit-exact for arrays).
+
+    A subclass validates in `_check` (all its fields in, the validated fields out), which the
+    dataclass constructor runs; decoders (and other hot paths) build with
+    ``X._from_checked(X._check(...))``, which skips the dataclass ``__init__``."""
+
+    @staticmethod
+    def _check(**fields: Any) -> dict[str, Any]:
+        return fields
+
+    def __post_init__(self) -> None:
+        d = self.__dict__
+        d.update(self._check(**d))
+
+    @classmethod
+    def _from_checked(cls, fields: dict[str, Any]) -> Self:
+        """A message from the output of `_check` (private: nothing is validated here)."""
+        obj = object.__new__(cls)
+        obj.__dict__.update(fields)
+        return obj
 
     def encode(self) -> bytes:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -366,16 +444,20 @@ class Reference(_Message):
     twin: np.ndarray | None = None
     mac: bytes | None = None
 
-    def __post_init__(self) -> None:
-        _set(self, "uav", _int("uav", self.uav, 1, MAX_UAV))
-        _set(self, "step", _int("step", self.step, 0))
-        _set(self, "seq", _int("seq", self.seq, 0))
-        _set(self, "u", _floats("u", self.u, (3,)))
-        _set(self, "sender", _str("sender", self.sender))
-        if self.twin is not None:
-            _set(self, "twin", _floats("twin", self.twin, (6,)))
-        if self.mac is not None and (not isinstance(self.mac, bytes) or not 1 <= len(self.mac) <= MAX_MAC):
+    @staticmethod
+    def _check(uav: Any, step: Any, seq: Any, u: Any, sender: Any, twin: Any, mac: Any) -> dict[str, Any]:
+        fields = {
+            "uav": _int("uav", uav, 1, MAX_UAV),
+            "step": _int("step", step, 0),
+            "seq": _int("seq", seq, 0),
+            "u": _floats("u", u, (3,)),
+            "sender": _str("sender", sender),
+            "twin": None if twin is None else _floats("twin", twin, (6,)),
+            "mac": mac,
+        }
+        if mac is not None and (not isinstance(mac, bytes) or not 1 <= len(mac) <= MAX_MAC):
             raise ProtocolError(f"must be 1..{MAX_MAC} bytes", "mac")
+        return fields
 
     @property
     def twin_p(self) -> np.ndarray | None:
@@ -414,7 +496,7 @@ def decode_reference(payload: bytes, uav: int | None = None) -> Reference:
     """Decode a `Reference`; if ``uav`` is given, the message must be for that UAV."""
     m = _unpack(payload, "ref", ("uav", "step", "seq", "u", "sender"), ("twin", "mac"))
     twin = m.get("twin")
-    ref = Reference(
+    return Reference._from_checked(Reference._check(
         uav=_expect_uav(m["uav"], uav),
         step=m["step"],
         seq=m["seq"],
@@ -422,8 +504,7 @@ def decode_reference(payload: bytes, uav: int | None = None) -> Reference:
         sender=m["sender"],
         twin=None if twin is None else _bin("twin", twin, _F8, 6),
         mac=m.get("mac"),
-    )
-    return ref
+    ))
 
 
 def _expect_uav(got: Any, expected: int | None) -> int:
@@ -460,20 +541,27 @@ class StateBatch(_Message):
     ref_seq: int = -1
     rejected: int = 0
 
-    def __post_init__(self) -> None:
-        _set(self, "uav", _int("uav", self.uav, 1, MAX_UAV))
-        _set(self, "seq", _int("seq", self.seq, 0))
-        _set(self, "step0", _int("step0", self.step0, 0))
-        n = _int("n", self.n, 1, MAX_BATCH)
-        _set(self, "n", n)
-        _set(self, "p", _floats("p", self.p, (n + 1, 3)))
-        _set(self, "v", _floats("v", self.v, (n + 1, 3)))
-        _set(self, "u_hat", _floats("u_hat", self.u_hat, (n, 3)))
-        _set(self, "spikes", _ints("spikes", self.spikes, n))
-        _set(self, "weight_updates", _int("weight_updates", self.weight_updates, 0))
-        _set(self, "mode", _str("mode", self.mode, MODES))
-        _set(self, "ref_seq", _int("ref_seq", self.ref_seq, -1))
-        _set(self, "rejected", _int("rejected", self.rejected, 0))
+    @staticmethod
+    def _check(uav: Any, seq: Any, step0: Any, n: Any, p: Any, v: Any, u_hat: Any, spikes: Any, weight_updates: Any,
+               mode: Any, ref_seq: Any, rejected: Any) -> dict[str, Any]:
+        uav = _int("uav", uav, 1, MAX_UAV)
+        seq = _int("seq", seq, 0)
+        step0 = _int("step0", step0, 0)
+        n = _int("n", n, 1, MAX_BATCH)
+        return {
+            "uav": uav,
+            "seq": seq,
+            "step0": step0,
+            "n": n,
+            "p": _floats("p", p, (n + 1, 3)),
+            "v": _floats("v", v, (n + 1, 3)),
+            "u_hat": _floats("u_hat", u_hat, (n, 3)),
+            "spikes": _ints("spikes", spikes, n),
+            "weight_updates": _int("weight_updates", weight_updates, 0),
+            "mode": _str("mode", mode, MODES),
+            "ref_seq": _int("ref_seq", ref_seq, -1),
+            "rejected": _int("rejected", rejected, 0),
+        }
 
     @property
     def last_step(self) -> int:
@@ -526,22 +614,22 @@ def decode_state(payload: bytes, uav: int | None = None) -> StateBatch:
     m = _unpack(payload, "state", _STATE_FIELDS)
     n = _int("n", m["n"], 1, MAX_BATCH)
     spikes = _bin("spikes", m["spikes"], _I4, n)
-    if spikes.size and spikes.min() < 0:
+    if not _in_range(spikes, 0, _I4_MAX):
         raise ProtocolError("entries must be >= 0", "spikes")
-    return StateBatch(
+    return StateBatch._from_checked(StateBatch._check(
         uav=_expect_uav(m["uav"], uav),
         seq=m["seq"],
         step0=m["step0"],
         n=n,
-        p=_bin("p", m["p"], _F8, 3 * (n + 1)).reshape(n + 1, 3),
-        v=_bin("v", m["vel"], _F8, 3 * (n + 1)).reshape(n + 1, 3),
-        u_hat=_bin("u_hat", m["u_hat"], _F8, 3 * n).reshape(n, 3),
+        p=_bin("p", m["p"], _F8, n + 1, 3),
+        v=_bin("v", m["vel"], _F8, n + 1, 3),
+        u_hat=_bin("u_hat", m["u_hat"], _F8, n, 3),
         spikes=spikes,
         weight_updates=m["weight_updates"],
         mode=m["mode"],
         ref_seq=m["ref_seq"],
         rejected=m["rejected"],
-    )
+    ))
 
 
 # --------------------------------------------------------------------------- Tick / Ack
@@ -550,13 +638,29 @@ def decode_state(payload: bytes, uav: int | None = None) -> StateBatch:
 def _need(field: str, x: Any) -> Mapping[int, int]:
     if not isinstance(x, Mapping):
         raise ProtocolError(f"must be a map uav -> seq (got {type(x).__name__})", field)
-    out = {}
+    out: dict[int, int] = {}
+    ordered, last = True, 0  # keys usually come in ascending order: then no sort is needed
     for k, s in x.items():
-        if type(k) is int and type(s) is int and 1 <= k <= MAX_UAV and -1 <= s <= MAX_INT:
-            out[k] = s  # fast path; the checks below give the precise error
-            continue
-        out[_int(f"{field}.key", k, 1, MAX_UAV)] = _int(f"{field}[{k}]", s, -1)
-    return MappingProxyType(dict(sorted(out.items())))
+        if not (type(k) is int and type(s) is int and 1 <= k <= MAX_UAV and -1 <= s <= MAX_INT):
+            s = _int(f"{field}[{k}]", s, -1)  # the precise checks (value first, as ever)
+            k = _int(f"{field}.key", k, 1, MAX_UAV)
+        out[k] = s
+        if k <= last:
+            ordered = False
+        last = k
+    return MappingProxyType(out if ordered else dict(sorted(out.items())))
+
+
+def _uav_ids(field: str, x: Any) -> tuple[int, ...]:
+    """Sorted distinct UAV ids."""
+    if not isinstance(x, list | tuple):
+        raise ProtocolError(f"must be a list of UAV ids (got {type(x).__name__})", field)
+    last = 0
+    for u in x:  # fast path: plain ints, ascending; the general form below gives the precise error
+        if not (type(u) is int and last < u <= MAX_UAV):
+            return tuple(sorted({_int(field, u, 1, MAX_UAV) for u in x}))
+        last = u
+    return x if type(x) is tuple else tuple(x)
 
 
 @dataclass(frozen=True, eq=False)
@@ -581,21 +685,20 @@ class Tick(_Message):
     active: tuple[int, ...] = ()
     cloud_up: bool = True
 
-    def __post_init__(self) -> None:
-        _set(self, "seq", _int("seq", self.seq, 0))
-        _set(self, "step0", _int("step0", self.step0, 0))
-        _set(self, "n", _int("n", self.n, 0, MAX_BATCH))
-        _set(self, "need_refs", _need("need_refs", self.need_refs))
-        _set(self, "need_states", _need("need_states", self.need_states))
-        if not isinstance(self.stop, bool | np.bool_):
-            raise ProtocolError(f"must be a bool (got {type(self.stop).__name__})", "stop")
-        _set(self, "stop", bool(self.stop))
-        if not isinstance(self.cloud_up, bool | np.bool_):
-            raise ProtocolError(f"must be a bool (got {type(self.cloud_up).__name__})", "cloud_up")
-        _set(self, "cloud_up", bool(self.cloud_up))
-        if not isinstance(self.active, list | tuple):
-            raise ProtocolError(f"must be a list of UAV ids (got {type(self.active).__name__})", "active")
-        _set(self, "active", tuple(sorted({_int("active", u, 1, MAX_UAV) for u in self.active})))
+    @staticmethod
+    def _check(seq: Any, step0: Any, n: Any, need_refs: Any, need_states: Any, stop: Any, active: Any,
+               cloud_up: Any) -> dict[str, Any]:
+        fields = {
+            "seq": _int("seq", seq, 0),
+            "step0": _int("step0", step0, 0),
+            "n": _int("n", n, 0, MAX_BATCH),
+            "need_refs": _need("need_refs", need_refs),
+            "need_states": _need("need_states", need_states),
+            "stop": _bool("stop", stop),
+            "cloud_up": _bool("cloud_up", cloud_up),
+        }
+        fields["active"] = _uav_ids("active", active)
+        return fields
 
     def _map(self) -> dict:
         return {
@@ -620,10 +723,10 @@ _TICK_OPTIONAL = ("active", "cloud_up")
 
 
 def _tick_of(m: dict) -> Tick:
-    return Tick(
+    return Tick._from_checked(Tick._check(
         seq=m["seq"], step0=m["step0"], n=m["n"], need_refs=m["need_refs"], need_states=m["need_states"],
         stop=m["stop"], active=m.get("active", ()), cloud_up=m.get("cloud_up", True),
-    )
+    ))
 
 
 def decode_tick(payload: bytes) -> Tick:
@@ -644,18 +747,33 @@ class TickBundle(_Message):
 
     ticks: tuple[Tick, ...]
 
-    def __post_init__(self) -> None:
-        ticks = tuple(self.ticks)
+    @staticmethod
+    def _check(ticks: Any) -> dict[str, Any]:
+        ticks = tuple(ticks)
+        if _is_bundle(ticks):  # fast path; the checks below give the precise error
+            return {"ticks": ticks}
         if not 1 <= len(ticks) <= MAX_TICKS_PER_BUNDLE or not all(isinstance(t, Tick) for t in ticks):
             raise ProtocolError(f"must hold 1..{MAX_TICKS_PER_BUNDLE} ticks", "ticks")
         if any(b.seq != a.seq + 1 for a, b in zip(ticks, ticks[1:], strict=False)):
             raise ProtocolError("tick seqs must be consecutive", "ticks")
         if any(t.stop for t in ticks[:-1]):
             raise ProtocolError("only the last tick may be the stop tick", "ticks")
-        _set(self, "ticks", ticks)
+        return {"ticks": ticks}
 
     def encode(self) -> bytes:
         return _pack({"v": SCHEMA_VERSION, "k": "ticks", "ticks": [t._map() for t in self.ticks]})
+
+
+def _is_bundle(ticks: tuple[Any, ...]) -> bool:
+    """Fast test: 1..MAX_TICKS_PER_BUNDLE ticks with consecutive seqs, none but the last a stop tick."""
+    if not 1 <= len(ticks) <= MAX_TICKS_PER_BUNDLE:
+        return False
+    prev = None
+    for t in ticks:
+        if type(t) is not Tick or (prev is not None and (prev.stop or t.seq != prev.seq + 1)):
+            return False
+        prev = t
+    return True
 
 
 def decode_ticks(payload: bytes) -> tuple[Tick, ...]:
@@ -690,7 +808,7 @@ def _bundle_of(m: dict) -> TickBundle:
         if not isinstance(t, dict):
             raise ProtocolError("must be a tick map", f"ticks[{i}]")
         ticks.append(_tick_of(_check_map(t, "tick", _TICK_REQUIRED, _TICK_OPTIONAL)))
-    return TickBundle(tuple(ticks))
+    return TickBundle._from_checked(TickBundle._check(ticks=ticks))
 
 
 @dataclass(frozen=True, eq=False)
@@ -700,9 +818,9 @@ class Ack(_Message):
     name: str
     tick_seq: int
 
-    def __post_init__(self) -> None:
-        _set(self, "name", _str("name", self.name))
-        _set(self, "tick_seq", _int("tick_seq", self.tick_seq, 0))
+    @staticmethod
+    def _check(name: Any, tick_seq: Any) -> dict[str, Any]:
+        return {"name": _str("name", name), "tick_seq": _int("tick_seq", tick_seq, 0)}
 
     def encode(self) -> bytes:
         return _pack({"v": SCHEMA_VERSION, "k": "ack", "name": self.name, "tick_seq": self.tick_seq})
@@ -711,7 +829,7 @@ class Ack(_Message):
 def decode_ack(payload: bytes) -> Ack:
     """Decode an `Ack`."""
     m = _unpack(payload, "ack", ("name", "tick_seq"))
-    return Ack(name=m["name"], tick_seq=m["tick_seq"])
+    return Ack._from_checked(Ack._check(name=m["name"], tick_seq=m["tick_seq"]))
 
 
 Message = Reference | StateBatch | Tick | TickBundle | Ack
