@@ -636,7 +636,7 @@ def decode_state(payload: bytes, uav: int | None = None) -> StateBatch:
 
 
 def _need(field: str, x: Any) -> Mapping[int, int]:
-    if not isinstance(x, Mapping):
+    if type(x) is not dict and not isinstance(x, Mapping):  # (an ABC check is slow: a dict first)
         raise ProtocolError(f"must be a map uav -> seq (got {type(x).__name__})", field)
     out: dict[int, int] = {}
     ordered, last = True, 0  # keys usually come in ascending order: then no sort is needed
