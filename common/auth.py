@@ -14,9 +14,10 @@ misconfigured (or bypassed by a peer that reaches the edge another way).
 - The fleet key is 32 random bytes kept as 64 hex characters in a file of mode 0600
   (`write_key_file`, `load_key_file`).
 
-Cost (measured on the project machine, Python 3.11): `sign` ~5.6 us, `verify` ~3.1 us per
-reference (decoding one is ~10 us). The MAC adds 22 bytes to an encoded reference (67 -> 89):
-the 4-byte ``"mac"`` map key and a 2 + 16 byte msgpack bin.
+Cost (measured on the project machine, Python 3.11): `sign` ~4.4 us, `verify` ~3.4 us per
+reference, mostly the HMAC and the encoding it covers (decoding one is ~6 us). The MAC adds 22
+bytes to an encoded reference (67 -> 89): the 4-byte ``"mac"`` map key and a 2 + 16 byte msgpack
+bin.
 """
 
 from __future__ import annotations
