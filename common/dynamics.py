@@ -17,9 +17,20 @@ from __future__ import annotations
 
 import numpy as np
 
+_F64 = np.dtype(np.float64)
+_ONE_UAV = ((3,), (3,), (3,), _F64, _F64, _F64)
+
 
 def integrate(p: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """One exact ZOH step of eq. 4-5. Works on one UAV (3,) or a fleet (n, 3); returns new arrays."""
-    p_next = p + dt * v + (0.5 * dt * dt) * u
+    h = 0.5 * dt * dt
+    if (p.shape, v.shape, u.shape, p.dtype, v.dtype, u.dtype) == _ONE_UAV:
+        # the same float64 operations on Python floats: one UAV costs ~2x less than in 5 numpy calls
+        p0, p1, p2 = p.tolist()
+        v0, v1, v2 = v.tolist()
+        u0, u1, u2 = u.tolist()
+        return (np.array([p0 + dt * v0 + h * u0, p1 + dt * v1 + h * u1, p2 + dt * v2 + h * u2]),
+                np.array([v0 + dt * u0, v1 + dt * u1, v2 + dt * u2]))
+    p_next = p + dt * v + h * u
     v_next = v + dt * u
     return p_next, v_next

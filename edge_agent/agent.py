@@ -13,7 +13,7 @@ A reference ends ``hold``/``failsafe`` at once.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,8 +24,7 @@ from edge_agent.snn import SpikeCodingNetwork
 MODES = ("track", "hold", "failsafe")
 
 
-@dataclass(frozen=True)
-class EdgeStep:
+class EdgeStep(NamedTuple):  # immutable; a NamedTuple is built ~4x faster than a frozen dataclass
     u_hat: np.ndarray  # the SNN output this step
     u_applied: np.ndarray  # what the plant flew on (u_hat, or the failsafe brake)
     spikes: int

@@ -89,12 +89,13 @@ _NO_SPIKES = np.zeros(0, dtype=np.int64)
 _NO_SPIKES.setflags(write=False)
 
 
-def _finite_vector(u: np.ndarray | Sequence[float], n_out: int) -> np.ndarray:
-    """``u`` as a float array of shape (n_out,), or ValueError."""
+def _finite_list(u: np.ndarray | Sequence[float], n_out: int) -> list[float]:
+    """``u`` (shape (n_out,)) as a list of n_out finite floats, or ValueError."""
     u_arr = np.asarray(u, dtype=float)
-    if u_arr.shape != (n_out,) or not math.isfinite(float(np.maximum.reduce(np.abs(u_arr)))):
+    ul = u_arr.tolist() if u_arr.shape == (n_out,) else None
+    if ul is None or not all(map(math.isfinite, ul)):
         raise ValueError(f"u: must be {n_out} finite numbers (got {u!r})")
-    return u_arr
+    return ul
 
 
 class SpikeCodingNetwork:
@@ -108,6 +109,11 @@ class SpikeCodingNetwork:
     the same bits, so `edge_agent.snn_batch.SpikeCodingNetworkBatch` (M of these stepped at once)
     reproduces M separate instances exactly. With small n_out this costs about as many numpy
     calls as the BLAS form.
+
+    Call overhead. At n_out = 3 a numpy call costs far more than its arithmetic, so the n_out-sized
+    state (Q, uhb) is held as Python floats (`Q` and `uhb` are array views of it for checkpoints
+    and tests) and the N-sized work of a reference step runs in preallocated scratch arrays. A
+    Python float operation is the same IEEE double operation as numpy's, so the bits are unchanged.
     """
 
     def __init__(self, params: SNN, dt: float, n_out: int = 3, seed: int | Sequence[int] = 0,
@@ -131,10 +137,10 @@ class SpikeCodingNetwork:
         self.s = 1.0
         self.rb = np.zeros(n)
         self.xb = np.zeros(self.p)
-        self.uhb = np.zeros(n_out)
+        self._uh = [0.0] * n_out  # uhb
         self.c = 1.0
         self.V0 = np.zeros(n)
-        self.Q = np.zeros(n_out)
+        self._q = [0.0] * n_out  # Q
         self.rho = float(np.min(self.T / self.d_norm))  # |Q| below this: no neuron can reach threshold
         self.W = np.zeros((n_out, self.p))  # Omega_s = D^T W
         self.learned = False
@@ -147,22 +153,49 @@ class SpikeCodingNetwork:
         self.ops_last_step = 0
 
     def _derive(self) -> None:
-        """Quantities fixed by D: thresholds T, |D_i|, the rows of D."""
+        """Quantities fixed by D: thresholds T, |D_i|, the rows of D, and the step's scratch arrays."""
         self.T = 0.5 * (np.einsum("ij,ij->j", self.D, self.D) + self.nu_c + self.mu_c)  # thresholds
         self.d_norm = np.sqrt(np.einsum("ij,ij->j", self.D, self.D))
         self._rows = list(self.D)  # D[k] views, for D^T x = sum_k D[k] x_k
+        self._cols = self.D.T.tolist()  # D[:, i] as floats: a spike's change of uhb
         # G = D^T D by the same elementwise sums: row i is D^T D_i, the fast-weight column of a
         # spike of neuron i without its mu' e_i part (G is symmetric; rows are contiguous)
         g = self._rows[0][:, None] * self._rows[0]
         for row in self._rows[1:]:
             g += row[:, None] * row
         self.G = g
+        # a reference step's two D^T products (of Q and e) in one pass: D2[j] = D, X[j, k] = x_jk
+        o, n = self.D.shape
+        self._D2 = np.stack([self.D, self.D])  # (2, n_out, N)
+        self._prod = np.empty_like(self._D2)
+        self._prod_k = [self._prod[:, k] for k in range(o)]  # (2, N) views, summed in order k
+        self._acc = np.empty((2, n))  # [D^T Q, D^T e]
+        self._tmp = np.empty(n)
+        self._psi = np.empty(self.M.shape[1])
+        self._wpsi = np.empty((o, self.M.shape[1]))
 
     # ------------------------------------------------------------------ outputs
 
     @property
+    def Q(self) -> np.ndarray:
+        return np.array(self._q)
+
+    @Q.setter
+    def Q(self, value: np.ndarray) -> None:
+        self._q = np.asarray(value, dtype=float).tolist()
+
+    @property
+    def uhb(self) -> np.ndarray:
+        return np.array(self._uh)
+
+    @uhb.setter
+    def uhb(self, value: np.ndarray) -> None:
+        self._uh = np.asarray(value, dtype=float).tolist()
+
+    @property
     def u_hat(self) -> np.ndarray:
-        return self.s * self.uhb
+        s = self.s
+        return np.array([s * x for x in self._uh])
 
     @property
     def r(self) -> np.ndarray:
@@ -203,35 +236,46 @@ class SpikeCodingNetwork:
         """Advance one dt (eq. 1-3); ``u`` is the reference if one arrived this step, else None."""
         ops = 0
         o, n, p = self.n_out, self.n, self.p
+        a = self.a
         # 1. learned slow drive (eq. 2's Omega_s psi), accumulated in the n_out space, and the leak
         s0 = self.s  # psi is taken at the r of the start of the step
         psi = None
         learned = self.learned
         if learned:
-            psi = np.tanh(s0 * self.xb + self.theta)
+            psi = self._psi
+            np.multiply(self.xb, s0, out=psi)
+            psi += self.theta
+            np.tanh(psi, out=psi)  # tanh(s0 xb + theta)
             ops += 3 * p
-        self.c *= self.a
-        Q = self.Q
-        Q *= self.a
+        self.c *= a
         ops += 1 + o
         if learned:
-            Q += self.dt * np.add.reduce(self.W * psi, axis=1)  # = .sum(axis=1), without the wrapper
+            dt = self.dt
+            wp = np.multiply(self.W, psi, out=self._wpsi)
+            w = np.add.reduce(wp, axis=1).tolist()  # = .sum(axis=1), without the wrapper
+            q = self._q = [x * a + dt * y for x, y in zip(self._q, w, strict=True)]  # Q <- a Q + dt W psi
             ops += o * p + 2 * o
-        self.s *= self.a
+        else:
+            q = self._q = [x * a for x in self._q]
+        s = self.s = s0 * a
         ops += 1
+        uh = self._uh
         v_live = False
         V = self.V0
         if u is not None:
             # 2. error feedback: relax V toward D^T e - mu' r with gain g
-            u_arr = _finite_vector(u, o)
-            e = u_arr - self.s * self.uhb
-            el = e.tolist()
+            el = [x - s * y for x, y in zip(_finite_list(u, o), uh, strict=True)]  # e = u - u_hat
             V, target = self._materialise_with(el)
             ops += 2 * o + 2 * n * o + n
+            tmp = self._tmp
             if self.mu_c:
-                target -= self.mu_c * (self.s * self.rb)
+                np.multiply(self.rb, s, out=tmp)
+                tmp *= self.mu_c
+                target -= tmp  # target -= mu' r
                 ops += 2 * n
-            V += self.g * (target - V)
+            target -= V
+            target *= self.g
+            V += target  # V += g (target - V)
             ops += 2 * n
             v_live = True
             # 3. eq. 3, factored: Omega_s += eta dt (D^T e) psi^T  <=>  W += eta dt e psi^T
@@ -243,7 +287,8 @@ class SpikeCodingNetwork:
                 if psi is None:
                     psi = np.tanh(s0 * self.xb + self.theta)
                     ops += 3 * p
-                self.W += (self.learn_rate * e)[:, None] * psi  # np.outer, elementwise
+                lr = self.learn_rate
+                self.W += np.array([lr * x for x in el])[:, None] * psi  # np.outer, elementwise
                 ops += o + 2 * o * p
                 self.weight_updates += 1
                 self.learned = True
@@ -252,7 +297,7 @@ class SpikeCodingNetwork:
             if self.rho > 0.0:
                 ops += 2 * o + 1
                 qq = 0.0
-                for x in Q.tolist():
+                for x in q:
                     qq = qq + x * x
             if self.rho <= 0.0 or qq >= self.rho * self.rho:
                 V = self._materialise()
@@ -262,40 +307,45 @@ class SpikeCodingNetwork:
         fired = _NO_SPIKES
         if v_live:
             T = self.T
+            diff = self._tmp
             if self.max_spikes > 0:
-                diff = V - T
+                np.subtract(V, T, out=diff)
                 i = int(diff.argmax())
                 ops += 2 * n
             if self.max_spikes > 0 and diff[i] > 0.0:
                 fired_l: list[int] = []
-                M, D, G, mu_c = self.M, self.D, self.G, self.mu_c
+                M, G, cols, mu_c, rb, xb = self.M, self.G, self._cols, self.mu_c, self.rb, self.xb
                 while True:
-                    inv = 1.0 / self.s
-                    self.rb[i] += inv
-                    self.xb += inv * M[i]
-                    self.uhb += inv * D[:, i]
+                    inv = 1.0 / s
+                    rb[i] += inv
+                    xb += inv * M[i]
+                    uh = [x + inv * y for x, y in zip(uh, cols[i], strict=True)]  # uhb += inv D[:, i]
                     V -= G[i]  # Omega_f[:, i] = D^T D_i + mu' e_i
                     V[i] -= mu_c
                     ops += 2 + p + o + n
                     fired_l.append(i)
                     if len(fired_l) >= self.max_spikes:
                         break
-                    diff = V - T
+                    np.subtract(V, T, out=diff)
                     i = int(diff.argmax())
                     ops += 2 * n
                     if diff[i] <= 0.0:
                         break
                 fired = np.array(fired_l, dtype=np.int64)
             self.V0, self.c = V, 1.0
-            self.Q = np.zeros(o)
-            self.rho = float(np.minimum.reduce(np.minimum(T, T - V) / self.d_norm))
+            self._q = [0.0] * o
+            np.subtract(T, V, out=diff)
+            np.minimum(T, diff, out=diff)
+            diff /= self.d_norm
+            self.rho = float(np.minimum.reduce(diff))  # min_i min(T_i, T_i - V_i) / |D_i|
             ops += 4 * n
-        if self.s < _RENORM_BELOW:
-            self.rb *= self.s
-            self.xb *= self.s
-            self.uhb *= self.s
-            self.s = 1.0
+        if s < _RENORM_BELOW:
+            self.rb *= s
+            self.xb *= s
+            uh = [x * s for x in uh]
+            s = self.s = 1.0
             ops += n + p + o
+        self._uh = uh
         self.steps += 1
         self.fired_last_step = fired
         k = fired.size
@@ -303,26 +353,32 @@ class SpikeCodingNetwork:
         self.spikes_total += k
         self.ops_last_step = ops
         self.ops_total += ops
-        return self.s * self.uhb
+        return np.array([s * x for x in uh])
 
     def _materialise(self) -> np.ndarray:
         """V = c V0 + D^T Q as a fresh array (the caller counts the ops)."""
         out = self.c * self.V0
-        out += self._dtx(self.Q.tolist())
+        out += self._dtx(self._q)
         return out
 
     def _materialise_with(self, e: list[float]) -> tuple[np.ndarray, np.ndarray]:
         """(c V0 + D^T Q, D^T e): the two D^T products of a reference step in one pass over D
-        (column 0 of an (N, 2) accumulator is D^T Q, column 1 D^T e; the same per-element sums
-        as `_dtx`)."""
-        x = np.array([self.Q.tolist(), e])  # (2, n_out)
-        rows = self._rows
-        acc = rows[0][:, None] * x[:, 0]
-        for k in range(1, len(rows)):
-            acc += rows[k][:, None] * x[:, k]
-        out = self.c * self.V0
-        out += acc[:, 0]
-        return out, acc[:, 1].copy()
+        (row 0 of the (2, N) accumulator is D^T Q, row 1 D^T e; the same per-element sums as
+        `_dtx`). Both are scratch: V0 is scaled in place (the step replaces it by the result),
+        D^T e is valid until the next call."""
+        o = self.n_out
+        prod, pk, acc = self._prod, self._prod_k, self._acc
+        np.multiply(self._D2, np.array(self._q + e).reshape(2, o, 1), out=prod)
+        if o == 1:
+            acc[...] = pk[0]
+        else:
+            np.add(pk[0], pk[1], out=acc)
+            for b in pk[2:]:
+                acc += b
+        out = self.V0
+        out *= self.c
+        out += acc[0]
+        return out, acc[1]
 
     # ------------------------------------------------------------------ checkpoints
 

@@ -109,3 +109,20 @@ def test_rejects_bad_input() -> None:
     batch.step(np.array([[0.0, np.nan, 0.0], [0.0, 0.0, 0.0]]), np.array([False, True]))  # masked row ignored
     with pytest.raises(ValueError):
         SpikeCodingNetworkBatch(TABLE5, DT, [])
+
+
+@pytest.mark.parametrize("n_out,params", [(1, WILD), (2, TABLE5), (4, WILD), (3, dataclasses.replace(WILD, mu=0.0))])
+def test_single_network_scratch_paths_match_batch(n_out: int, params: SNN) -> None:
+    """The single network keeps its n_out-sized state in Python floats and its reference step in
+    scratch arrays; the batch (plain array form) is its bit-for-bit reference for other n_out and mu' = 0."""
+    seeds = [[4, 3, m] for m in range(3)]
+    nets = [SpikeCodingNetwork(params, DT, n_out=n_out, seed=s) for s in seeds]
+    batch = SpikeCodingNetworkBatch(params, DT, seeds, n_out=n_out)
+    for k in range(300):
+        got = np.array([k % (2 + m) == 0 for m in range(3)])
+        u = np.array([np.resize(signal(k, m), n_out) for m in range(3)])
+        expect = np.array([net.step(u[m] if got[m] else None) for m, net in enumerate(nets)])
+        assert np.array_equal(batch.step(u, got), expect), k
+        assert np.array_equal(batch.u_hat, np.array([net.u_hat for net in nets]))
+    _compare(nets, batch)
+    assert batch.weight_updates.min() > 0 and batch.spikes_total.min() > 0
