@@ -55,17 +55,15 @@ class EdgeCore:
 
     def step(self, u_ref: np.ndarray | None) -> EdgeStep:
         """One step: feed the reference (or nothing) to the SNN, fly the plant on its output."""
-        if u_ref is None:
-            self.silent_steps += 1
-        else:
-            self.silent_steps = 0
-        u_hat = self.snn.step(u_ref)
-        if self.silent_steps > self.failsafe_after:
-            self.mode = "failsafe"
+        silent = self.silent_steps = 0 if u_ref is not None else self.silent_steps + 1
+        snn = self.snn
+        u_hat = snn.step(u_ref)
+        if silent > self.failsafe_after:
+            mode = "failsafe"
             u_applied = -self.scenario.failsafe.kv_hold * self.v
         else:
-            self.mode = "track" if self.silent_steps <= self.track_gap else "hold"
+            mode = "track" if silent <= self.track_gap else "hold"
             u_applied = u_hat
+        self.mode = mode
         self.p, self.v = integrate(self.p, self.v, u_applied, self.dt)
-        return EdgeStep(u_hat=u_hat, u_applied=u_applied, spikes=self.snn.spikes_last_step,
-                        fired=self.snn.fired_last_step, mode=self.mode)
+        return EdgeStep(u_hat, u_applied, snn.spikes_last_step, snn.fired_last_step, mode)

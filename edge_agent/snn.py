@@ -141,7 +141,7 @@ class SpikeCodingNetwork:
         self.c = 1.0
         self.V0 = np.zeros(n)
         self._q = [0.0] * n_out  # Q
-        self.rho = float(np.min(self.T / self.d_norm))  # |Q| below this: no neuron can reach threshold
+        self.rho = self._rho_T  # |Q| below this: no neuron can reach threshold
         self.W = np.zeros((n_out, self.p))  # Omega_s = D^T W
         self.learned = False
         self.steps = 0
@@ -151,11 +151,18 @@ class SpikeCodingNetwork:
         self.weight_updates = 0
         self.ops_total = 0
         self.ops_last_step = 0
+        # the ops of a step's fixed parts: the leak (c, Q, s); the learned drive (psi, W psi, Q);
+        # a reference's feedback (e, D^T Q and D^T e, V), its relaxation and the |e| test
+        o, p = n_out, self.p
+        self._ops_leak = 2 + o
+        self._ops_drive = 3 * p + o * p + 2 * o
+        self._ops_ref = (2 * o + 2 * n * o + n) + 2 * n + (2 * o + 1)
 
     def _derive(self) -> None:
         """Quantities fixed by D: thresholds T, |D_i|, the rows of D, and the step's scratch arrays."""
         self.T = 0.5 * (np.einsum("ij,ij->j", self.D, self.D) + self.nu_c + self.mu_c)  # thresholds
         self.d_norm = np.sqrt(np.einsum("ij,ij->j", self.D, self.D))
+        self._rho_T = float(np.min(self.T / self.d_norm))  # rho at V = 0
         self._rows = list(self.D)  # D[k] views, for D^T x = sum_k D[k] x_k
         self._cols = self.D.T.tolist()  # D[:, i] as floats: a spike's change of uhb
         # G = D^T D by the same elementwise sums: row i is D^T D_i, the fast-weight column of a
@@ -234,31 +241,26 @@ class SpikeCodingNetwork:
 
     def step(self, u: np.ndarray | None) -> np.ndarray:
         """Advance one dt (eq. 1-3); ``u`` is the reference if one arrived this step, else None."""
-        ops = 0
         o, n, p = self.n_out, self.n, self.p
         a = self.a
         # 1. learned slow drive (eq. 2's Omega_s psi), accumulated in the n_out space, and the leak
         s0 = self.s  # psi is taken at the r of the start of the step
-        psi = None
         learned = self.learned
+        self.c *= a
         if learned:
             psi = self._psi
             np.multiply(self.xb, s0, out=psi)
             psi += self.theta
             np.tanh(psi, out=psi)  # tanh(s0 xb + theta)
-            ops += 3 * p
-        self.c *= a
-        ops += 1 + o
-        if learned:
+            w = np.add.reduce(np.multiply(self.W, psi, out=self._wpsi), 1).tolist()  # = (W * psi).sum(axis=1)
             dt = self.dt
-            wp = np.multiply(self.W, psi, out=self._wpsi)
-            w = np.add.reduce(wp, axis=1).tolist()  # = .sum(axis=1), without the wrapper
             q = self._q = [x * a + dt * y for x, y in zip(self._q, w, strict=True)]  # Q <- a Q + dt W psi
-            ops += o * p + 2 * o
+            ops = self._ops_leak + self._ops_drive
         else:
+            psi = None
             q = self._q = [x * a for x in self._q]
+            ops = self._ops_leak
         s = self.s = s0 * a
-        ops += 1
         uh = self._uh
         v_live = False
         V = self.V0
@@ -266,7 +268,7 @@ class SpikeCodingNetwork:
             # 2. error feedback: relax V toward D^T e - mu' r with gain g
             el = [x - s * y for x, y in zip(_finite_list(u, o), uh, strict=True)]  # e = u - u_hat
             V, target = self._materialise_with(el)
-            ops += 2 * o + 2 * n * o + n
+            ops += self._ops_ref
             tmp = self._tmp
             if self.mu_c:
                 np.multiply(self.rb, s, out=tmp)
@@ -276,10 +278,8 @@ class SpikeCodingNetwork:
             target -= V
             target *= self.g
             V += target  # V += g (target - V)
-            ops += 2 * n
             v_live = True
             # 3. eq. 3, factored: Omega_s += eta dt (D^T e) psi^T  <=>  W += eta dt e psi^T
-            ops += 2 * o + 1
             ee = 0.0
             for x in el:
                 ee = ee + x * x
@@ -334,10 +334,11 @@ class SpikeCodingNetwork:
                 fired = np.array(fired_l, dtype=np.int64)
             self.V0, self.c = V, 1.0
             self._q = [0.0] * o
+            # rho = min_i min(T_i, T_i - V_i) / |D_i|; dividing by |D_i| > 0 is monotone, so this is
+            # min(min_i T_i / |D_i|, min_i (T_i - V_i) / |D_i|), the first term fixed by D (ops: as written)
             np.subtract(T, V, out=diff)
-            np.minimum(T, diff, out=diff)
             diff /= self.d_norm
-            self.rho = float(np.minimum.reduce(diff))  # min_i min(T_i, T_i - V_i) / |D_i|
+            self.rho = min(float(np.minimum.reduce(diff)), self._rho_T)
             ops += 4 * n
         if s < _RENORM_BELOW:
             self.rb *= s
