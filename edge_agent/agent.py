@@ -24,7 +24,9 @@ from edge_agent.snn import SpikeCodingNetwork
 MODES = ("track", "hold", "failsafe")
 
 
-class EdgeStep(NamedTuple):  # immutable; a NamedTuple is built ~4x faster than a frozen dataclass
+class EdgeStep(NamedTuple):
+    """One step's result (immutable; a NamedTuple is built ~3x faster than a frozen dataclass)."""
+
     u_hat: np.ndarray  # the SNN output this step
     u_applied: np.ndarray  # what the plant flew on (u_hat, or the failsafe brake)
     spikes: int

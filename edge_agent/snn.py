@@ -111,8 +111,8 @@ class SpikeCodingNetwork:
     calls as the BLAS form.
 
     Call overhead. At n_out = 3 a numpy call costs far more than its arithmetic, so the n_out-sized
-    state (Q, uhb) is held as Python floats (`Q` and `uhb` are array views of it for checkpoints
-    and tests) and the N-sized work of a reference step runs in preallocated scratch arrays. A
+    state (Q, uhb) is held as Python floats (the `Q` and `uhb` properties give and take arrays, for
+    checkpoints and tests) and the N-sized work of a step runs in preallocated scratch arrays. A
     Python float operation is the same IEEE double operation as numpy's, so the bits are unchanged.
     """
 
@@ -315,8 +315,9 @@ class SpikeCodingNetwork:
             if self.max_spikes > 0 and diff[i] > 0.0:
                 fired_l: list[int] = []
                 M, G, cols, mu_c, rb, xb = self.M, self.G, self._cols, self.mu_c, self.rb, self.xb
+                cap = self.max_spikes
+                inv = 1.0 / s  # a spike adds 1 to r = s rb
                 while True:
-                    inv = 1.0 / s
                     rb[i] += inv
                     xb += inv * M[i]
                     uh = [x + inv * y for x, y in zip(uh, cols[i], strict=True)]  # uhb += inv D[:, i]
@@ -324,7 +325,7 @@ class SpikeCodingNetwork:
                     V[i] -= mu_c
                     ops += 2 + p + o + n
                     fired_l.append(i)
-                    if len(fired_l) >= self.max_spikes:
+                    if len(fired_l) >= cap:
                         break
                     np.subtract(V, T, out=diff)
                     i = int(diff.argmax())
