@@ -24,7 +24,8 @@ _ONE_UAV = ((3,), (3,), (3,), _F64, _F64, _F64)
 def integrate(p: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """One exact ZOH step of eq. 4-5. Works on one UAV (3,) or a fleet (n, 3); returns new arrays."""
     h = 0.5 * dt * dt
-    if (p.shape, v.shape, u.shape, p.dtype, v.dtype, u.dtype) == _ONE_UAV:
+    if type(p) is type(v) is type(u) is np.ndarray and (
+            (p.shape, v.shape, u.shape, p.dtype, v.dtype, u.dtype) == _ONE_UAV):
         # the same float64 operations on Python floats: one UAV costs ~2x less than in 5 numpy calls
         p0, p1, p2 = p.tolist()
         v0, v1, v2 = v.tolist()

@@ -8,7 +8,7 @@ from common.dynamics import integrate
 
 
 def _array_form(p: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    return p + dt * v + (0.5 * dt * dt) * u, v + dt * u
+    return p + dt * v + (0.5 * dt * dt) * u, v + dt * u  # the array form, as written before the fast path
 
 
 def test_one_uav_fast_path_is_bit_identical() -> None:
@@ -32,6 +32,7 @@ def test_other_shapes_and_dtypes_take_the_array_form() -> None:
         (rng.standard_normal(3), rng.standard_normal(3), rng.standard_normal(3).astype(np.float32)),
         (rng.standard_normal(3), rng.standard_normal(3), rng.standard_normal(1)),  # broadcast u
         (rng.standard_normal(2), rng.standard_normal(2), rng.standard_normal(2)),
+        ([0.5, -1.0, 2.0], rng.standard_normal(3), rng.standard_normal(3)),  # a list broadcasts, as before
     ]
     for p, v, u in cases:
         for g, w in zip(integrate(p, v, u, 0.01), _array_form(p, v, u, 0.01), strict=True):
