@@ -1,8 +1,10 @@
 """The cloud's collision-free formation control law (eq. 6-10, Table 2), pure and vectorised.
 
 All functions take (n, 3) float arrays (positions ``p``, velocities ``v``, targets) and return new
-arrays; nothing is mutated. No Python loop runs over UAVs or UAV pairs: neighbours come from
-``scipy.spatial.cKDTree.query_pairs`` and per-UAV sums from ``np.bincount``.
+arrays; nothing is mutated. The public functions run no Python loop over UAVs or UAV pairs:
+neighbours come from a dense pairwise path or ``scipy.spatial.cKDTree.query_pairs`` and per-UAV
+sums from ``np.bincount``; `control_law` evaluates a small fleet's pair terms in plain floats
+instead, bit-identically (see Performance below).
 
     u_i  = u_f_i + u_c_i (+ u_o_i)                                     (10)
     u_f_i = -Kp (p_i - c_i) - Kv (v_i - v_ref)                         (7, with the authors' Kv term)
@@ -50,6 +52,15 @@ fleet, so per-call overhead matters as much as asymptotics:
   once per call and shared by detection (Table 2) and the safety term; when no UAV is within
   ``radius + r_d`` of any obstacle (the usual case) both are skipped exactly (each would
   contribute nothing).
+* Small fleets (n <= ``SCALAR_MAX_N``): numpy's ~1 us per call dominates on (n, 3) arrays, so
+  `control_law` evaluates the pair terms -- neighbour pairs and eq. 8-9, Table 2's detection and
+  waypoint iteration, the safety term -- in plain Python floats over the few UAV/UAV and
+  UAV/obstacle pairs (`_control_law_scalar`; eq. 7 stays vectorised). Every operation and sum is
+  the vectorised path's, in the same order, so u is bit-identical to composing the public
+  functions (`tests/test_perf_paths.py`); the waypoint iteration stops at the first free
+  waypoint. A fleet with more than ``SCALAR_MAX_PAIRS`` neighbour pairs takes the vectorised
+  eq. 8-9 (a dense 12-16 UAV flock then pays ~10 us for the abandoned scalar search; measured:
+  flock6's and deploy15's `CloudCore.step` 2.1x and 1.2x faster).
 """
 
 from __future__ import annotations
@@ -105,6 +116,16 @@ def _upper(n: int) -> np.ndarray:
     m = np.triu(np.ones((n, n), dtype=bool), k=1)
     m.setflags(write=False)
     return m
+
+
+def _dot_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a . b along the last axis, summed as (a0 b0 + a2 b2) + a1 b1.
+
+    That is the order ``np.einsum`` sums three products in (numpy 2.x, measured), which the first
+    version used: results stay bit-identical to it, and the scalar path repeats it
+    (`_scalar_in_fov` and the other plain-float dot products).
+    """
+    return (a[..., 0] * b[..., 0] + a[..., 2] * b[..., 2]) + a[..., 1] * b[..., 1]
 
 
 def _sqnorm(x: np.ndarray) -> np.ndarray:
@@ -262,7 +283,7 @@ def _detect(rel: np.ndarray, dist: np.ndarray, radii: np.ndarray, heading: np.nd
     """Table 2's detection test from precomputed ``rel = c - p`` (n, K, 3) and ``dist = |rel|`` (n, K)."""
     speed = _norm_rows(heading)
     in_range = dist < radii[None, :] + r_d
-    dot = np.einsum("nkc,nc->nk", rel, heading)
+    dot = _dot_rows(rel, heading[:, None, :])
     cos_fov = math.cos(math.radians(fov_deg))
     # angle < fov  <=>  cos(angle) > cos(fov); written without division
     in_fov = dot > cos_fov * dist * speed[:, None]
@@ -313,7 +334,7 @@ def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, rel: np.ndarra
     fn = _norm_rows(fh)[:, None]
     f = np.where(fn > MIN_SPEED, fh / np.maximum(fn, _EPS), 0.0)
     away = -rel[ui, ok] * _HORIZONTAL  # (p - c), horizontal
-    away = away - np.einsum("ij,ij->i", away, f)[:, None] * f
+    away = away - _dot_rows(away, f)[:, None] * f
     an = _norm_rows(away)[:, None]
     right = f[:, [1, 0, 2]] * np.array([1.0, -1.0, 0.0])  # f x e_z = (f_y, -f_x, 0)
     right[_norm_rows(right) < 0.5] = (0.0, -1.0, 0.0)  # no flight direction: -y
@@ -326,7 +347,7 @@ def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, rel: np.ndarra
     to_obs = rel[ui, ok][:, None, :] - k[None, :, None] * disp_dir[:, None, :]  # (m, K, 3)
     dist_w = _norm_rows(to_obs)
     speed = _norm_rows(vu)
-    dot = np.einsum("mkc,mc->mk", to_obs, vu)
+    dot = _dot_rows(to_obs, vu[:, None, :])
     cos_fov = math.cos(math.radians(control.fov_deg))
     still = (dist_w < (rad + control.r_d)[:, None]) & (dot > cos_fov * dist_w * speed[:, None])
     free = ~still
@@ -387,7 +408,7 @@ def _repulsion(v: np.ndarray, rel: np.ndarray, dc: np.ndarray, radii: np.ndarray
         unit[has_dir] = rel_n[has_dir] / dc_n[has_dir, None]
         unit[~has_dir] = (1.0, 0.0, 0.0)
     mag = _repulsion_magnitude(d[ui, ok], control.r_s, r_o, control.kc1, control.collision_profile)
-    closing = np.maximum(np.einsum("ij,ij->i", v[ui], unit), 0.0)
+    closing = np.maximum(_dot_rows(v[ui], unit), 0.0)
     f = -mag[:, None] * unit - control.kc2 * closing[:, None] * unit
     return np.bincount(((3 * ui)[:, None] + np.arange(3)).ravel(), weights=f.ravel(),
                        minlength=3 * n).reshape(n, 3)
@@ -425,6 +446,230 @@ def saturate(u: np.ndarray, u_max: float) -> np.ndarray:
     return u * np.minimum(1.0, u_max / np.maximum(norm, _EPS))
 
 
+# --------------------------------------------------------------------------- scalar path
+# For a small fleet the vectorised functions above are dominated by per-call numpy overhead on
+# (n, 3) arrays. `_control_law_scalar` evaluates the same equations in plain Python floats: the
+# same IEEE operations in the same order and the same sums (each from 0.0, in pair order), so it
+# is bit-identical to composing the vectorised functions (tests/test_perf_paths.py).
+
+#: Up to this many UAVs `control_law` takes the scalar path.
+SCALAR_MAX_N = 16
+#: Above this many neighbour pairs the scalar path sums eq. 8-9 vectorised (`collision_avoidance`):
+#: ~1 us a pair in plain floats against ~12 us for the vectorised pair search and sums (measured).
+SCALAR_MAX_PAIRS = 12
+
+
+@functools.lru_cache(maxsize=64)
+def _obstacle_floats(obstacles: tuple[Obstacle, ...]) -> tuple[tuple[float, float, float, float], ...]:
+    """((cx, cy, cz, radius), ...) as Python floats, cached per obstacle tuple."""
+    centers, radii = _obstacle_arrays_cached(obstacles)
+    return tuple((cx, cy, cz, r) for (cx, cy, cz), r in zip(centers.tolist(), radii.tolist(), strict=True))
+
+
+def _profile_shift(kc1: float, r_s: float, r_d: float, profile: str) -> float:
+    """What `_repulsion_magnitude` subtracts from kc1 / gap^2: kc1 / (r_d - r_s)^2 or 0 (x - 0.0 == x)."""
+    if profile == "shifted":
+        return kc1 / (r_d - r_s) ** 2
+    if profile != "literal":
+        raise ValueError(f"collision profile must be 'literal' or 'shifted' (got {profile!r})")
+    return 0.0
+
+
+def _scalar_pairs(pl: list[list[float]], r_d: float,
+                  max_pairs: int) -> list[tuple[int, int, float, float, float, float]] | None:
+    """`neighbour_pairs` on a list of rows: [(i, j, p_ij x, y, z, d)] with i < j, d < r_d, lexicographic;
+    None as soon as there are more than ``max_pairs``.
+
+    The per-pair arithmetic is `neighbour_pairs`' (p_j - p_i, then (x^2 + y^2) + z^2). A pair with
+    |dx| >= r_d is skipped before the rest: exact, since in floating point too
+    d >= sqrt(fl(dx^2)) = |dx| (the sum of squares only grows and sqrt is monotone).
+    """
+    out = []
+    n = len(pl)
+    for i in range(n):
+        xi, yi, zi = pl[i]
+        for j in range(i + 1, n):
+            xj, yj, zj = pl[j]
+            dx = xj - xi
+            if dx >= r_d or dx <= -r_d:
+                continue
+            dy, dz = yj - yi, zj - zi
+            d = math.sqrt((dx * dx + dy * dy) + dz * dz)
+            if d < r_d:
+                if len(out) == max_pairs:
+                    return None
+                out.append((i, j, dx, dy, dz, d))
+    return out
+
+
+def _scalar_pair_forces(pairs: list[tuple[int, int, float, float, float, float]], vl: list[list[float]],
+                        control: Control) -> np.ndarray:
+    """`collision_avoidance`'s (n, 3) sums (eq. 8-9) over the pairs of `_scalar_pairs` (at least one)."""
+    r_s, r_d, kc1, kc2 = control.r_s, control.r_d, control.kc1, control.kc2
+    shift = _profile_shift(kc1, r_s, r_d, control.collision_profile)
+    floor = GAP_FLOOR_FRACTION * (r_d - r_s)
+    eps = _EPS
+    n = len(vl)
+    pos = [[0.0, 0.0, 0.0] for _ in range(n)]  # `_pair_sums`: f acting on i, summed in pair order,
+    neg = [[0.0, 0.0, 0.0] for _ in range(n)]  # minus the reactions on j, summed in pair order
+    for i, j, dx, dy, dz, d in pairs:
+        if d > eps:
+            ux, uy, uz = dx / d, dy / d, dz / d
+        else:
+            ux, uy, uz = 1.0, 0.0, 0.0  # coincident UAVs: pushed apart along +x
+        gap = max(d - r_s, floor)
+        m = -(kc1 / (gap * gap) - shift)  # -mag (eq. 9, guarded; shifted or literal)
+        (vix, viy, viz), (vjx, vjy, vjz) = vl[i], vl[j]
+        fx = m * ux + kc2 * (vjx - vix)
+        fy = m * uy + kc2 * (vjy - viy)
+        fz = m * uz + kc2 * (vjz - viz)
+        pi, nj = pos[i], neg[j]
+        pi[0] += fx
+        pi[1] += fy
+        pi[2] += fz
+        nj[0] += fx
+        nj[1] += fy
+        nj[2] += fz
+    return np.array([[a[0] - b[0], a[1] - b[1], a[2] - b[2]] for a, b in zip(pos, neg, strict=True)])
+
+
+def _scalar_heading(p: list[float], v: list[float], t: list[float]) -> tuple[float, float, float]:
+    """`flight_direction` of one UAV."""
+    vx, vy, vz = v
+    if math.sqrt((vx * vx + vy * vy) + vz * vz) <= MIN_SPEED:
+        return t[0] - p[0], t[1] - p[1], t[2] - p[2]
+    return vx, vy, vz
+
+
+def _scalar_in_fov(rx: float, ry: float, rz: float, dist: float, h: tuple[float, float, float], speed: float,
+                   cos_fov: float) -> bool:
+    """`_detect`'s FOV test for one pair: angle(h, rel) < fov, i.e. rel . h > cos(fov) |rel| |h|."""
+    hx, hy, hz = h
+    return (rx * hx + rz * hz) + ry * hy > cos_fov * dist * speed  # the order of `_dot_rows`
+
+
+def _scalar_waypoint_disp(rel: tuple[float, float, float], h: tuple[float, float, float], speed: float,
+                          reach: float, cos_fov: float, step: float, k_max: int) -> tuple[float, float, float]:
+    """`_waypoints`' displacement of one detected UAV/obstacle pair (``rel = c - p``, heading ``h``
+    with |h| = ``speed``, detection range ``reach = radius + r_d``)."""
+    rx, ry, rz = rel
+    hx, hy, hz = h
+    hz0 = hz * 0.0  # the vectorised path multiplies by (1, 1, 0)
+    fn = math.sqrt((hx * hx + hy * hy) + hz0 * hz0)
+    fx, fy, fz = (hx / fn, hy / fn, hz0 / fn) if fn > MIN_SPEED else (0.0, 0.0, 0.0)
+    ax, ay, az = -rx, -ry, -rz * 0.0
+    dot = (ax * fx + az * fz) + ay * fy  # the order of `_dot_rows`
+    ax, ay, az = ax - dot * fx, ay - dot * fy, az - dot * fz
+    an = math.sqrt((ax * ax + ay * ay) + az * az)
+    if an > 1e-9:
+        sx, sy, sz = ax / an, ay / an, az / an
+    else:
+        sx, sy, sz = fy, -fx, fz * 0.0  # f x e_z
+        if math.sqrt((sx * sx + sy * sy) + sz * sz) < 0.5:
+            sx, sy, sz = 0.0, -1.0, 0.0
+    dx, dy, dz = step * (sx - fx), step * (sy - fy), step * (sz - fz)
+    k = k_max
+    for it in range(1, k_max + 1):
+        kf = float(it)
+        tx, ty, tz = rx - kf * dx, ry - kf * dy, rz - kf * dz
+        dist = math.sqrt((tx * tx + ty * ty) + tz * tz)
+        if not (dist < reach and _scalar_in_fov(tx, ty, tz, dist, h, speed, cos_fov)):
+            k = it  # the first waypoint that no longer detects the obstacle
+            break
+    kf = float(k)
+    return kf * dx, kf * dy, kf * dz
+
+
+def _scalar_repulsion_force(rel: tuple[float, float, float], dc: float, d: float, v: list[float],
+                            control: Control, r_o: float) -> tuple[float, float, float]:
+    """`_repulsion`'s force of one near UAV/obstacle pair (surface distance ``d`` < r_o)."""
+    rx, ry, rz = rel
+    ux, uy, uz = (rx / dc, ry / dc, rz / dc) if dc > _EPS else (1.0, 0.0, 0.0)
+    gap = max(d - control.r_s, GAP_FLOOR_FRACTION * (r_o - control.r_s))
+    mag = control.kc1 / (gap * gap) - _profile_shift(control.kc1, control.r_s, r_o, control.collision_profile)
+    closing = max((v[0] * ux + v[2] * uz) + v[1] * uy, 0.0)
+    damp = control.kc2 * closing
+    return -mag * ux - damp * ux, -mag * uy - damp * uy, -mag * uz - damp * uz
+
+
+def _scalar_obstacles(pl: list[list[float]], vl: list[list[float]], targets: np.ndarray,
+                      obstacles: Sequence[Obstacle], control: Control) -> tuple[np.ndarray, np.ndarray | None]:
+    """Table 2's waypoints and the safety term per UAV/obstacle pair, as `control_law` uses them:
+    (the targets to use, u_obs (n, 3) or None when `control_law` adds none).
+
+    Per pair exactly `_waypoints` and `_repulsion`. Only pairs within the detection range
+    |p - c| < radius + r_d are evaluated, as in `control_law`'s vectorised path (the safety term
+    acts within r_o < r_d of the surface), and a pair with an axis offset >= radius + r_d is
+    skipped before its distance is taken (exact: |p - c| >= each |offset|). ``targets`` is not
+    modified.
+    """
+    obs = _obstacle_floats(tuple(obstacles))
+    r_d, step = control.r_d, control.obstacle_step_m
+    r_o = control.r_s + SAFETY_RANGE_FRACTION * (control.r_d - control.r_s)
+    cos_fov = math.cos(math.radians(control.fov_deg))
+    k_max = int(math.ceil(2.0 * (max(o[3] for o in obs) + r_d) / step)) + 1  # as `_waypoints`
+    tl = None  # the targets as rows, once a UAV detects an obstacle
+    u_obs = None  # rows, once a pair is in range (then `control_law` adds u_obs, zeros included)
+    for i, p in enumerate(pl):
+        px, py, pz = p
+        heading = None
+        total = None
+        for cx, cy, cz, rad in obs:
+            rx, ry, rz = cx - px, cy - py, cz - pz
+            reach = rad + r_d
+            if not (-reach < rx < reach and -reach < ry < reach and -reach < rz < reach):
+                continue
+            dc = math.sqrt((rx * rx + ry * ry) + rz * rz)
+            if not dc < reach:
+                continue
+            if u_obs is None:
+                u_obs = [[0.0, 0.0, 0.0] for _ in pl]
+            if heading is None:  # Table 2's detection: in range, then the FOV of a moving heading
+                heading = _scalar_heading(p, vl[i], targets[i].tolist())
+                hx, hy, hz = heading
+                speed = math.sqrt((hx * hx + hy * hy) + hz * hz)
+            if speed > MIN_SPEED and _scalar_in_fov(rx, ry, rz, dc, heading, speed, cos_fov):
+                wx, wy, wz = _scalar_waypoint_disp((rx, ry, rz), heading, speed, reach, cos_fov, step, k_max)
+                total = [0.0, 0.0, 0.0] if total is None else total
+                total[0] += wx
+                total[1] += wy
+                total[2] += wz
+            d = dc - rad
+            if d < r_o:
+                fx, fy, fz = _scalar_repulsion_force((rx, ry, rz), dc, d, vl[i], control, r_o)
+                ui = u_obs[i]
+                ui[0] += fx
+                ui[1] += fy
+                ui[2] += fz
+        if total is not None:
+            tl = targets.tolist() if tl is None else tl
+            tl[i] = [px + total[0], py + total[1], pz + total[2]]
+    use = targets if tl is None else np.array(tl, dtype=np.float64)
+    return use, (np.array(u_obs) if u_obs is not None and control.obstacle_repulsion else None)
+
+
+def _scalar_eligible(p: np.ndarray, v: np.ndarray, targets: np.ndarray, obstacles: Sequence[Obstacle]) -> bool:
+    """Whether `_control_law_scalar` applies: a small fleet, (n, 3) p and v (and targets with obstacles)."""
+    n = p.shape[0]
+    return n <= SCALAR_MAX_N and p.shape == v.shape == (n, 3) and (not obstacles or targets.shape == (n, 3))
+
+
+def _control_law_scalar(p: np.ndarray, v: np.ndarray, targets: np.ndarray, v_ref: np.ndarray, control: Control,
+                        obstacles: Sequence[Obstacle]) -> np.ndarray:
+    """`control_law` before saturation with the pair terms in plain floats (see `_scalar_eligible`)."""
+    pl, vl = p.tolist(), v.tolist()
+    use_targets, u_obs = _scalar_obstacles(pl, vl, targets, obstacles, control) if obstacles else (targets, None)
+    u = formation_control(p, v, use_targets, v_ref, control.kp, control.kv)
+    pairs = _scalar_pairs(pl, control.r_d, SCALAR_MAX_PAIRS) if len(pl) >= 2 else []
+    if pairs is None:  # a dense fleet: the vectorised sums cost less than many pairs in plain floats
+        u += collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2, control.collision_profile)
+    else:
+        u += _scalar_pair_forces(pairs, vl, control) if pairs else 0.0  # no pairs: `collision_avoidance`'s zeros
+    if u_obs is not None:
+        u += u_obs
+    return u
+
+
 def control_law(
     p: np.ndarray,
     v: np.ndarray,
@@ -440,6 +685,8 @@ def control_law(
     saturates |u_i|.
     """
     p, v = _as_array(p), _as_array(v)
+    if _scalar_eligible(p, v, t_arr := _as_array(targets), obstacles):
+        return saturate(_control_law_scalar(p, v, t_arr, v_ref, control, obstacles), control.u_max)
     use_targets = targets
     u_obs = None
     if obstacles:

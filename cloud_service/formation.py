@@ -7,6 +7,7 @@ the matching reference velocity used by the Kv term of the control law.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -32,11 +33,18 @@ class FormationPlan:
         base.setflags(write=False)
         return cls(base_targets=base, flock=scenario.flock)
 
+    @functools.cached_property
+    def _flock_velocity(self) -> np.ndarray:
+        """``flock.velocity`` as a read-only (3,) array (cached: `offset` runs every step)."""
+        v = np.array(self.flock.velocity, dtype=np.float64)
+        v.setflags(write=False)
+        return v
+
     def offset(self, t: float) -> np.ndarray:
         """(3,) translation of the formation at time t: v_flock * max(0, t - start_s)."""
         if math.isinf(self.flock.start_s) or t <= self.flock.start_s:
             return np.zeros(3)
-        return np.asarray(self.flock.velocity, dtype=np.float64) * (t - self.flock.start_s)
+        return self._flock_velocity * (t - self.flock.start_s)
 
     def targets(self, t: float) -> np.ndarray:
         """(n, 3) formation targets c_v(t) of eq. 7 at time t (a new array)."""

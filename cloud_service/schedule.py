@@ -32,13 +32,19 @@ class ReferenceSchedule:
         """Boolean mask (n,) of the UAVs that get ``u[i]`` sent at ``step`` (only ``allowed`` ones);
         records the sends."""
         if self.schedule.kind in ("paper", "periodic"):
-            mask = np.full(self.n, is_fixed_send_step(self.schedule, step))
+            if not is_fixed_send_step(self.schedule, step):
+                return np.zeros(self.n, dtype=bool)  # nothing sent, nothing to record
+            mask = np.ones(self.n, dtype=bool)
         else:
             delta = np.linalg.norm(u - self._last_u, axis=1)
             stale = (step - self._last_step) >= self.schedule.max_silence
             mask = ~(delta <= self.schedule.threshold) | stale  # NaN (never sent) -> send
         if allowed is not None:
             mask &= allowed
-        self._last_u[mask] = u[mask]
-        self._last_step[mask] = step
+        if mask.all():  # the usual send step: plain copies instead of boolean indexing
+            self._last_u[...] = u
+            self._last_step[...] = step
+        else:
+            self._last_u[mask] = u[mask]
+            self._last_step[mask] = step
         return mask

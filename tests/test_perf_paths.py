@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -9,7 +12,7 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from cloud_service import control as C
-from common.scenario import load_builtin
+from common.scenario import Obstacle, load_builtin
 
 FLOCK = load_builtin("flock6")
 CTRL = FLOCK.control
@@ -110,3 +113,182 @@ def test_min_pair_distance_paths(n):
     p = rng.random((n, 3)) * 10.0
     d, _ = cKDTree(p).query(p, k=2)
     assert C.min_pair_distance(p) == pytest.approx(float(d[:, 1].min()), rel=1e-12)
+
+
+def _random_case(rng: np.random.Generator, n: int):
+    """UAVs around several obstacles: some inside detection/safety range or inside an obstacle,
+    a coincident pair, hovering and barely moving UAVs (|v| <= MIN_SPEED), targets all around."""
+    k = int(rng.integers(1, 5))
+    centres = rng.normal(0.0, 1.5, (k, 3)) + [0.0, 0.0, 5.0]
+    obstacles = tuple(Obstacle(tuple(c.tolist()), float(r)) for c, r in zip(centres, rng.uniform(0.1, 0.6, k),
+                                                                           strict=True))
+    p = centres[rng.integers(0, k, n)] + rng.normal(0.0, 1.0, (n, 3)) * rng.uniform(0.2, 1.5)
+    if n >= 3:
+        p[2] = p[1]  # coincident UAVs
+    if n >= 4:
+        p[3] = centres[0]  # at an obstacle's centre
+    v = rng.normal(0.0, 0.6, (n, 3))
+    v[0] = 0.0  # hovering: looks along its target direction
+    if n >= 2:
+        v[1] = rng.normal(size=3) * (C.MIN_SPEED / 4.0)  # slow, not zero
+    if n >= 5:
+        v[4, 2] = 0.0  # purely horizontal flight
+    targets = p + rng.normal(0.0, 1.0, (n, 3))
+    if n >= 6:
+        targets[5] = p[5]  # hovering on its target would look nowhere
+        v[5] = 0.0
+    return p, v, targets, obstacles
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(1, C.SCALAR_MAX_N), profile=st.sampled_from(["literal", "shifted"]),
+       repulsion=st.booleans(), per_uav_vref=st.booleans())
+def test_scalar_control_law_bit_identical_to_vectorised(seed, n, profile, repulsion, per_uav_vref):
+    """`control_law`'s scalar path (plain floats, small fleets) against the vectorised composition
+    of the public functions: bit-identical, with several obstacles near and inside range."""
+    rng = np.random.default_rng(seed)
+    p, v, targets, obstacles = _random_case(rng, n)
+    control = dataclasses.replace(CTRL, collision_profile=profile, obstacle_repulsion=repulsion,
+                                  fov_deg=float(rng.uniform(20.0, 120.0)))
+    v_ref = rng.normal(0.0, 0.3, (n, 3)) if per_uav_vref else np.array([0.3, 0.0, 0.0])
+    assert C._scalar_eligible(p, v, targets, obstacles)
+    fast = C.control_law(p, v, targets, v_ref, control, obstacles)
+    assert np.array_equal(fast, _plain_control_law(p, v, targets, v_ref, control, obstacles))
+
+
+def test_scalar_path_covers_detection_repulsion_and_many_pairs(monkeypatch):
+    """The random cases above really exercise waypoints, the safety term and the many-pair fallback,
+    and the vectorised `control_law` (scalar path off) agrees with the scalar one."""
+    rng = np.random.default_rng(11)
+    seen = {"detected": 0, "near": 0, "many_pairs": 0}
+    cases = []
+    for _ in range(150):
+        n = int(rng.integers(2, C.SCALAR_MAX_N + 1))
+        p, v, targets, obstacles = _random_case(rng, n)
+        if rng.random() < 0.3:
+            p = p * 0.3  # a dense fleet: more than SCALAR_MAX_PAIRS neighbour pairs
+        cases.append((p, v, targets, obstacles))
+        seen["detected"] += bool(C.obstacle_waypoints(p, v, targets, obstacles, CTRL)[1].any())
+        seen["near"] += bool(C.obstacle_repulsion(p, v, obstacles, CTRL).any())
+        seen["many_pairs"] += C.neighbour_pairs(p, CTRL.r_d)[0].size > C.SCALAR_MAX_PAIRS
+    assert min(seen.values()) >= 10, seen
+    fast = [C.control_law(p, v, t, np.zeros(3), CTRL, obs) for p, v, t, obs in cases]
+    monkeypatch.setattr(C, "SCALAR_MAX_N", 0)
+    for u, (p, v, t, obs) in zip(fast, cases, strict=True):
+        assert np.array_equal(u, C.control_law(p, v, t, np.zeros(3), CTRL, obs))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(0, 30), spread=st.floats(0.1, 12.0))
+def test_scalar_pairs_equal_neighbour_pairs(seed, n, spread):
+    """The scalar pair search (pruned along x) gives `neighbour_pairs`' pairs, order and floats."""
+    rng = np.random.default_rng(seed)
+    p = rng.random((n, 3)) * spread
+    if n >= 2:
+        p[1] = p[0]
+    if n >= 4:
+        p[3] = p[2] + [1.5, 0.0, 0.0]  # |dx| exactly r_d: pruned, and not a pair either
+    i, j, p_ij, d = C.neighbour_pairs(p, 1.5, "tree")
+    expect = [(a, b, x, y, z, e) for a, b, (x, y, z), e in zip(i.tolist(), j.tolist(), p_ij.tolist(), d.tolist(),
+                                                                  strict=True)]
+    assert C._scalar_pairs(p.tolist(), 1.5, n * n) == expect
+    assert C._scalar_pairs(p.tolist(), 1.5, len(expect)) == expect
+    if expect:
+        assert C._scalar_pairs(p.tolist(), 1.5, len(expect) - 1) is None  # more than max_pairs
+
+
+def test_scalar_pairs_boundary_and_nan():
+    r_d = 1.5
+    below = float(np.nextafter(r_d, 0.0))
+    p = [[0.0, 0.0, 0.0], [r_d, 0.0, 0.0], [0.0, below, 0.0], [below, 0.0, 0.0]]
+    assert [(a, b) for a, b, *_ in C._scalar_pairs(p, r_d, 10)] == [(0, 2), (0, 3), (1, 3)]  # eq. 6 is strict
+    q = [[5.0, 0.0, 0.0], [0.0, 0.0, 0.0], [float("nan"), 0.0, 0.0], [1.0, 0.0, 0.0]]  # NaN: never a pair
+    assert [(a, b) for a, b, *_ in C._scalar_pairs(q, r_d, 10)] == [(1, 3)]
+    i, j, _, _ = C.neighbour_pairs(np.array(q), r_d)
+    assert list(zip(i.tolist(), j.tolist(), strict=True)) == [(1, 3)]
+
+
+def _fov_at_boundary(rel: np.ndarray, h: np.ndarray, dot: float) -> float | None:
+    """A fov_deg whose detection threshold (cos(fov) |rel|) |h| equals ``dot`` exactly, if one exists."""
+    dc, speed = float(C._norm_rows(rel)), float(C._norm_rows(h))
+    lo, hi = 0.0, 180.0  # the threshold decreases with fov
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        x = math.cos(math.radians(mid)) * dc * speed
+        if x == dot:
+            return mid
+        lo, hi = (mid, hi) if x > dot else (lo, mid)
+    return None
+
+
+def test_scalar_detection_is_bit_exact_at_the_fov_boundary():
+    """Where the FOV decision hangs on the last bit of (c - p) . v, the scalar path decides as the
+    vectorised one (`_dot_rows`' summation order): cases where two orders of the sum disagree."""
+    rng = np.random.default_rng(5)
+    found = 0
+    while found < 20:
+        rel, h = rng.normal(0.0, 1.0, 3), rng.normal(0.0, 1.0, 3)
+        ref = float(C._dot_rows(rel, h))
+        other = (rel[0] * h[0] + rel[1] * h[1]) + rel[2] * h[2]
+        if ref == other or min(ref, other) <= 0.0:
+            continue
+        fov = _fov_at_boundary(rel, h, min(ref, other))
+        if fov is None:
+            continue
+        found += 1
+        control = dataclasses.replace(CTRL, fov_deg=fov)
+        obstacles = (Obstacle(tuple(rel.tolist()), 2.0),)  # the UAV sits at the origin, in range
+        p, v, targets = np.zeros((1, 3)), h[None, :], np.ones((1, 3))
+        want = C.obstacle_waypoints(p, v, targets, obstacles, control)
+        assert want[1][0] == (ref > other)  # on the boundary: detected only with the larger sum
+        assert np.array_equal(C.control_law(p, v, targets, np.zeros(3), control, obstacles),
+                              _plain_control_law(p, v, targets, np.zeros(3), control, obstacles))
+
+
+@pytest.mark.parametrize("case", ["in_line_horizontal", "vertical_flight", "inside_obstacle", "centre"])
+def test_scalar_waypoint_special_directions(case):
+    """Table 2's ELSE branch (exactly in line: to the right) and a flight direction without a
+    horizontal part (then -y), a UAV inside an obstacle and one at its centre."""
+    c = np.array([2.0, 1.0, 5.0])
+    p, v = {
+        "in_line_horizontal": (c - [1.0, 0.0, 0.0], [0.4, 0.0, 0.0]),
+        "vertical_flight": (c - [0.0, 0.0, 1.0], [0.0, 0.0, 0.5]),
+        "inside_obstacle": (c - [0.1, 0.05, 0.0], [0.3, 0.1, 0.0]),
+        "centre": (c, [0.3, 0.0, 0.0]),
+    }[case]
+    p = np.array([p, p + [0.0, 3.0, 0.0]])
+    v = np.array([v, v])
+    obstacles = (Obstacle(tuple(c.tolist()), 0.3),)
+    targets = p + [1.0, 0.5, 0.0]
+    fast = C.control_law(p, v, targets, np.zeros(3), CTRL, obstacles)
+    assert np.array_equal(fast, _plain_control_law(p, v, targets, np.zeros(3), CTRL, obstacles))
+    if case != "centre":  # at the centre the FOV angle is undefined (dot 0): not detected
+        assert C.obstacle_waypoints(p, v, targets, obstacles, CTRL)[1][0]
+
+
+@pytest.mark.parametrize("kind", ["paper", "periodic", "event"])
+def test_schedule_select_fast_paths_match_boolean_indexing(kind):
+    """`ReferenceSchedule.select`'s shortcuts (no send step, everyone sent) against the plain
+    boolean-mask bookkeeping, with UAVs leaving and coming back."""
+    from cloud_service.schedule import ReferenceSchedule
+    from common.clock import is_fixed_send_step
+    from common.scenario import Schedule
+
+    sched = Schedule(kind=kind, continuous_steps=7, period=3, threshold=0.4, max_silence=6)
+    n = 5
+    fast = ReferenceSchedule(sched, n)
+    last_u, last_step = np.full((n, 3), np.nan), np.full(n, -(10**9), dtype=np.int64)
+    rng = np.random.default_rng(1)
+    for step in range(80):
+        u = rng.normal(0.0, 0.5, (n, 3))
+        allowed = rng.random(n) > 0.2 if step % 4 else None
+        if kind == "event":
+            mask = ~(np.linalg.norm(u - last_u, axis=1) <= sched.threshold) | ((step - last_step) >= sched.max_silence)
+        else:
+            mask = np.full(n, is_fixed_send_step(sched, step))
+        if allowed is not None:
+            mask &= allowed
+        last_u[mask], last_step[mask] = u[mask], step
+        got = fast.select(step, u, allowed)
+        assert got.dtype == bool and np.array_equal(got, mask)
+        assert np.array_equal(fast._last_u, last_u, equal_nan=True) and np.array_equal(fast._last_step, last_step)
