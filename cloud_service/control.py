@@ -110,6 +110,18 @@ def _gain(x: Sequence[float] | np.ndarray) -> np.ndarray:
     return _vec3(x) if isinstance(x, tuple) else _as_array(x)
 
 
+@functools.lru_cache(maxsize=256)
+def _neg_vec3(x: tuple[float, ...]) -> np.ndarray:
+    """-`_vec3` (cached: one numpy call less per eq. 7; negation is exact)."""
+    a = -_vec3(x)
+    a.setflags(write=False)
+    return a
+
+
+def _neg_gain(x: Sequence[float] | np.ndarray) -> np.ndarray:
+    return _neg_vec3(x) if isinstance(x, tuple) else -_as_array(x)
+
+
 @functools.lru_cache(maxsize=64)
 def _upper(n: int) -> np.ndarray:
     """(n, n) bool, True strictly above the diagonal (pairs i < j), read-only."""
@@ -204,7 +216,7 @@ def formation_control(
 ) -> np.ndarray:
     """Eq. 7 with the authors' damping term: u_f = -Kp (p - c) - Kv (v - v_ref); Kp, Kv diagonal (3,)."""
     p, v, targets, v_ref = _as_array(p), _as_array(v), _as_array(targets), _as_array(v_ref)
-    return -_gain(kp) * (p - targets) - _gain(kv) * (v - v_ref)
+    return _neg_gain(kp) * (p - targets) - _gain(kv) * (v - v_ref)
 
 
 def _repulsion_magnitude(d: np.ndarray, r_s: float, r_d: float, kc1: float, profile: str) -> np.ndarray:
@@ -459,13 +471,6 @@ SCALAR_MAX_N = 16
 SCALAR_MAX_PAIRS = 12
 
 
-@functools.lru_cache(maxsize=64)
-def _obstacle_floats(obstacles: tuple[Obstacle, ...]) -> tuple[tuple[float, float, float, float], ...]:
-    """((cx, cy, cz, radius), ...) as Python floats, cached per obstacle tuple."""
-    centers, radii = _obstacle_arrays_cached(obstacles)
-    return tuple((cx, cy, cz, r) for (cx, cy, cz), r in zip(centers.tolist(), radii.tolist(), strict=True))
-
-
 def _profile_shift(kc1: float, r_s: float, r_d: float, profile: str) -> float:
     """What `_repulsion_magnitude` subtracts from kc1 / gap^2: kc1 / (r_d - r_s)^2 or 0 (x - 0.0 == x)."""
     if profile == "shifted":
@@ -592,6 +597,17 @@ def _scalar_repulsion_force(rel: tuple[float, float, float], dc: float, d: float
     return -mag * ux - damp * ux, -mag * uy - damp * uy, -mag * uz - damp * uz
 
 
+@functools.lru_cache(maxsize=64)
+def _scalar_obstacle_setup(obstacles: tuple[Obstacle, ...], r_s: float, r_d: float, fov_deg: float,
+                           step: float) -> tuple[tuple[tuple[float, float, float, float], ...], float, float, int]:
+    """(obstacles as (cx, cy, cz, radius) floats, r_o, cos(fov), the waypoint iteration bound), cached."""
+    centers, radii = _obstacle_arrays_cached(obstacles)
+    obs = tuple((cx, cy, cz, r) for (cx, cy, cz), r in zip(centers.tolist(), radii.tolist(), strict=True))
+    r_o = r_s + SAFETY_RANGE_FRACTION * (r_d - r_s)
+    k_max = int(math.ceil(2.0 * (float(radii.max()) + r_d) / step)) + 1  # as `_waypoints`
+    return obs, r_o, math.cos(math.radians(fov_deg)), k_max
+
+
 def _scalar_obstacles(pl: list[list[float]], vl: list[list[float]], targets: np.ndarray,
                       obstacles: Sequence[Obstacle], control: Control) -> tuple[np.ndarray, np.ndarray | None]:
     """Table 2's waypoints and the safety term per UAV/obstacle pair, as `control_law` uses them:
@@ -603,11 +619,8 @@ def _scalar_obstacles(pl: list[list[float]], vl: list[list[float]], targets: np.
     skipped before its distance is taken (exact: |p - c| >= each |offset|). ``targets`` is not
     modified.
     """
-    obs = _obstacle_floats(tuple(obstacles))
     r_d, step = control.r_d, control.obstacle_step_m
-    r_o = control.r_s + SAFETY_RANGE_FRACTION * (control.r_d - control.r_s)
-    cos_fov = math.cos(math.radians(control.fov_deg))
-    k_max = int(math.ceil(2.0 * (max(o[3] for o in obs) + r_d) / step)) + 1  # as `_waypoints`
+    obs, r_o, cos_fov, k_max = _scalar_obstacle_setup(tuple(obstacles), control.r_s, r_d, control.fov_deg, step)
     tl = None  # the targets as rows, once a UAV detects an obstacle
     u_obs = None  # rows, once a pair is in range (then `control_law` adds u_obs, zeros included)
     for i, p in enumerate(pl):
