@@ -608,7 +608,7 @@ def _scalar_obstacle_setup(obstacles: tuple[Obstacle, ...], r_s: float, r_d: flo
     return obs, r_o, math.cos(math.radians(fov_deg)), k_max
 
 
-def _scalar_obstacles(pl: list[list[float]], vl: list[list[float]], targets: np.ndarray,
+def _scalar_obstacles(pl: list[list[float]], v: np.ndarray, targets: np.ndarray,
                       obstacles: Sequence[Obstacle], control: Control) -> tuple[np.ndarray, np.ndarray | None]:
     """Table 2's waypoints and the safety term per UAV/obstacle pair, as `control_law` uses them:
     (the targets to use, u_obs (n, 3) or None when `control_law` adds none).
@@ -638,7 +638,8 @@ def _scalar_obstacles(pl: list[list[float]], vl: list[list[float]], targets: np.
             if u_obs is None:
                 u_obs = [[0.0, 0.0, 0.0] for _ in pl]
             if heading is None:  # Table 2's detection: in range, then the FOV of a moving heading
-                heading = _scalar_heading(p, vl[i], targets[i].tolist())
+                vi = v[i].tolist()
+                heading = _scalar_heading(p, vi, targets[i].tolist())
                 hx, hy, hz = heading
                 speed = math.sqrt((hx * hx + hy * hy) + hz * hz)
             if speed > MIN_SPEED and _scalar_in_fov(rx, ry, rz, dc, heading, speed, cos_fov):
@@ -649,7 +650,7 @@ def _scalar_obstacles(pl: list[list[float]], vl: list[list[float]], targets: np.
                 total[2] += wz
             d = dc - rad
             if d < r_o:
-                fx, fy, fz = _scalar_repulsion_force((rx, ry, rz), dc, d, vl[i], control, r_o)
+                fx, fy, fz = _scalar_repulsion_force((rx, ry, rz), dc, d, vi, control, r_o)
                 ui = u_obs[i]
                 ui[0] += fx
                 ui[1] += fy
@@ -670,14 +671,14 @@ def _scalar_eligible(p: np.ndarray, v: np.ndarray, targets: np.ndarray, obstacle
 def _control_law_scalar(p: np.ndarray, v: np.ndarray, targets: np.ndarray, v_ref: np.ndarray, control: Control,
                         obstacles: Sequence[Obstacle]) -> np.ndarray:
     """`control_law` before saturation with the pair terms in plain floats (see `_scalar_eligible`)."""
-    pl, vl = p.tolist(), v.tolist()
-    use_targets, u_obs = _scalar_obstacles(pl, vl, targets, obstacles, control) if obstacles else (targets, None)
+    pl = p.tolist()
+    use_targets, u_obs = _scalar_obstacles(pl, v, targets, obstacles, control) if obstacles else (targets, None)
     u = formation_control(p, v, use_targets, v_ref, control.kp, control.kv)
     pairs = _scalar_pairs(pl, control.r_d, SCALAR_MAX_PAIRS) if len(pl) >= 2 else []
     if pairs is None:  # a dense fleet: the vectorised sums cost less than many pairs in plain floats
         u += collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2, control.collision_profile)
     else:
-        u += _scalar_pair_forces(pairs, vl, control) if pairs else 0.0  # no pairs: `collision_avoidance`'s zeros
+        u += _scalar_pair_forces(pairs, v.tolist(), control) if pairs else 0.0  # none: `collision_avoidance`'s zeros
     if u_obs is not None:
         u += u_obs
     return u
@@ -699,7 +700,8 @@ def control_law(
     """
     p, v = _as_array(p), _as_array(v)
     if _scalar_eligible(p, v, t_arr := _as_array(targets), obstacles):
-        return saturate(_control_law_scalar(p, v, t_arr, v_ref, control, obstacles), control.u_max)
+        u = _control_law_scalar(p, v, t_arr, v_ref, control, obstacles)
+        return u if control.u_max <= 0 else saturate(u, control.u_max)
     use_targets = targets
     u_obs = None
     if obstacles:
