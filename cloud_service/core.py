@@ -41,8 +41,14 @@ class CloudCore:
         self.twin = VirtualTwin(scenario.start_positions())
         self.schedule = ReferenceSchedule(scenario.schedule, scenario.n_uavs)
         self.next_ref_seq = np.zeros(scenario.n_uavs, dtype=np.int64)
-        self.active = np.ones(scenario.n_uavs, dtype=bool)
+        self._set_members(np.ones(scenario.n_uavs, dtype=bool))
         self.replans = 0
+
+    def _set_members(self, active: np.ndarray) -> None:
+        """``active`` (read-only: `set_active` is the only way to change it) and whether it is everyone."""
+        self.active = active.copy()
+        self.active.setflags(write=False)
+        self._all_active = bool(self.active.all())  # checked every step
 
     def set_active(self, active: np.ndarray, step: int) -> bool:
         """Change the controlled set; re-plan the CVT when it changed. Returns True on a re-plan."""
@@ -51,7 +57,7 @@ class CloudCore:
             return False
         left = self.active & ~active
         self.twin.v[left] = 0.0  # a UAV that left is frozen where it was last seen
-        self.active = active.copy()
+        self._set_members(active)
         self.plan = self.plan.replan(self.twin.p, active, self.scenario, t=step * self.scenario.dt)
         self.replans += 1
         return True
@@ -63,7 +69,7 @@ class CloudCore:
         targets = self.plan.targets(t)
         v_ref = self.plan.velocity(t)
         u = control_law(self.twin.p, self.twin.v, targets, v_ref, sc.control, sc.obstacles)
-        if not self.active.all():
+        if not self._all_active:
             # a UAV that left stays in the law as a frozen neighbour (its last known position is
             # avoided like any other UAV), but is not controlled
             u[~self.active] = 0.0

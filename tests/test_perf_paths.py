@@ -292,3 +292,22 @@ def test_schedule_select_fast_paths_match_boolean_indexing(kind):
         got = fast.select(step, u, allowed)
         assert got.dtype == bool and np.array_equal(got, mask)
         assert np.array_equal(fast._last_u, last_u, equal_nan=True) and np.array_equal(fast._last_step, last_step)
+
+
+def test_core_membership_flag_follows_set_active():
+    """`CloudCore.step` checks a cached "everyone is active" flag; `active` is read-only so the
+    flag cannot go stale, and a UAV that left is not controlled."""
+    from cloud_service.core import CloudCore
+
+    sc = FLOCK.with_steps(20)
+    core = CloudCore(sc)
+    assert core.step(0).u.any(axis=1).all()
+    with pytest.raises(ValueError):
+        core.active[2] = False
+    active = np.ones(sc.n_uavs, dtype=bool)
+    active[2] = False
+    assert core.set_active(active, 1)
+    u = core.step(1).u
+    assert not u[2].any() and u[[0, 1, 3, 4, 5]].any(axis=1).all()
+    assert core.set_active(np.ones(sc.n_uavs, dtype=bool), 2)
+    assert core.step(2).u.any(axis=1).all()
