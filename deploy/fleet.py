@@ -59,8 +59,12 @@ log = logging.getLogger("neurotwin.fleet")
 
 START_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
-TICK_WINDOW = 8  # ticks the clock sends ahead of the slowest edge (at least)
-TICK_BUNDLE = 4  # ticks per message on sim/tick (each service gets one delivery per bundle)
+# The clock sends ticks TICK_WINDOW ahead of the slowest edge, TICK_BUNDLE to a message; each
+# bundle carries the liveliness view of when it was issued, so a membership change shows in the
+# ticks after those already out (up to ~TICK_WINDOW + TICK_BUNDLE ticks later). Bundles of 8
+# instead of 4 halve the tick deliveries: flock6 stepping -0.3 s (3 of 4 interleaved pairs).
+TICK_WINDOW = 16  # ticks the clock sends ahead of the slowest edge (at least)
+TICK_BUNDLE = 8  # ticks per message on sim/tick (each service gets one delivery per bundle)
 RESEND_S = 5.0  # a tick not done after this long is sent again (answered from the services' caches);
 # after a router restart the outstanding ticks are re-sent at once (messages in flight were lost)
 LEASE_MS = 2000  # Zenoh lease of every session: a frozen (SIGSTOP) process is seen gone after ~2 s

@@ -56,7 +56,9 @@ def test_fleet_leaves_no_process_and_writes_logs(fleet_and_sim):
 
 def test_dead_edge_is_reported_with_name_and_status(short_flock, tmp_path):
     def kill_edge(done, recorder):
-        if done >= 60:
+        # early in the run: the services may be up to TICK_WINDOW ticks past the clock's view of
+        # progress, so a kill at the clock's step 60 of 120 could come after the run was over
+        if done >= 20:
             os.kill(procs_holder["pid"], 9)
 
     procs_holder: dict[str, int] = {}
