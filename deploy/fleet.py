@@ -68,6 +68,12 @@ TICK_BUNDLE = 8  # ticks per message on sim/tick (each service gets one delivery
 RESEND_S = 5.0  # a tick not done after this long is sent again (answered from the services' caches);
 # after a router restart the outstanding ticks are re-sent at once (messages in flight were lost)
 LEASE_MS = 2000  # Zenoh lease of every session: a frozen (SIGSTOP) process is seen gone after ~2 s
+# Zenoh's async runtimes in every process the launcher starts: one worker thread each instead of
+# two (the layout Zenoh's own latency benchmarks use). Fewer threads to wake on a 2-core host:
+# flock6 143 -> 113 context switches a batch, stepping -0.25 s median (6 of 6 interleaved pairs).
+# All runtimes on a single thread ("handover") halved the switches but stalled runs for seconds.
+ZENOH_RUNTIME = "(app: (worker_threads: 1), rx: (worker_threads: 1), tx: (worker_threads: 1), " \
+                "acc: (worker_threads: 1), net: (worker_threads: 1))"
 
 
 class FleetError(RuntimeError):
@@ -111,6 +117,7 @@ class ProcessGroup:
         log_path = self.log_dir / f"{name}.log"
         with open(log_path, "ab") as log:  # append: a restarted process keeps its predecessor's log
             env = dict(os.environ, PYTHONUNBUFFERED="1")
+            env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # the user's own setting wins
             popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True, preexec_fn=_die_with_parent)
         proc = ManagedProcess(name, popen, log_path)
