@@ -203,6 +203,7 @@ class CloudService(ServiceShell):
             cs = core.step(k)
             u[j], targets[j], sent[j] = cs.u, cs.targets, cs.send
             twin_p[j + 1], twin_v[j + 1] = core.twin.p, core.twin.v
+            outgoing = []
             for i in np.flatnonzero(cs.send):
                 if early and j > 0:  # cannot happen (batch_plan); never send what the manifest did not list
                     log.error("tick %d: a reference at step %d inside a fixed-schedule batch; not sent", tick.seq, k)
@@ -213,8 +214,12 @@ class CloudService(ServiceShell):
                     ref = auth.sign(ref, self.fleet_key)
                 payload = ref.encode()
                 ref_bytes[j, i] = len(payload)
-                self._put(protocol.ref_key(self.fleet, int(i) + 1), payload)
+                outgoing.append((protocol.ref_key(self.fleet, int(i) + 1), payload))
                 ref_steps.setdefault(int(i) + 1, []).append(k)
+            # built first, then put back to back: Zenoh's sender thread then writes several in one go
+            # (one wake-up of it, and of the router's reader, instead of one per reference)
+            for key, payload in outgoing:
+                self._put(key, payload)
             if j == (0 if early else n - 1):
                 self._publish_manifests(tick, members, ref_steps, early)
         self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent, ref_bytes))
