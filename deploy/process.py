@@ -16,6 +16,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 from common import protocol
@@ -27,6 +28,18 @@ log = logging.getLogger("neurotwin")
 # After the stop tick a service lingers this long (or until SIGTERM) before it closes its session:
 # Zenoh drops puts still queued when a session closes, and the final summaries must arrive.
 LINGER_S = 3.0
+
+
+def _linger(stop: threading.Event, seconds: float = LINGER_S) -> None:
+    """Wait ``seconds`` or until ``stop``, in short waits: Python runs a signal handler only in the
+    main thread, and a SIGTERM the kernel delivered to another thread (Zenoh's, a callback's) does
+    not interrupt a long wait there -- it was seen to keep an edge up for the whole linger."""
+    deadline = time.monotonic() + seconds
+    while not stop.is_set():
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return
+        stop.wait(min(left, 0.1))
 
 
 def _stop_on_signals() -> threading.Event:
@@ -109,7 +122,7 @@ def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", 
         log.info("cloud up: fleet %s, scenario %s, %d UAVs", fleet, scenario.name, scenario.n_uavs)
         try:
             (service.run_realtime if realtime else service.run_lockstep)(stop)
-            stop.wait(LINGER_S)
+            _linger(stop)
         finally:
             service.close()
     finally:
@@ -161,7 +174,7 @@ def serve_edge(uav: int | list[int], connect: list[str], fleet: str = "default",
         while any(th.is_alive() for th in threads) and not stop.is_set():
             for th in threads:
                 th.join(timeout=0.2)
-        stop.wait(LINGER_S)
+        _linger(stop)
     finally:
         for service in services:
             service.close()
