@@ -60,7 +60,7 @@ def manifest_key(fleet: str) -> str:
 def progress_key(fleet: str) -> str:
     """Harness key of the cloud's progress (``sim/cloud/progress``): its manifest of the first tick
     of every tick bundle it received and of any tick with none pending after it -- all the clock
-    needs; with nobody subscribed to every manifest on ``sim/cloud/batch``, Zenoh keeps those
+    needs (with nobody subscribed to every manifest on ``sim/cloud/batch``, Zenoh keeps those
     off the network)."""
     from common.protocol import sim_key
 

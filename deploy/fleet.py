@@ -71,7 +71,7 @@ LEASE_MS = 2000  # Zenoh lease of every session: a frozen (SIGSTOP) process is s
 # Zenoh's async runtimes in every process the launcher starts: one worker thread each instead of
 # two (the layout Zenoh's own latency benchmarks use). Fewer threads to wake on a 2-core host:
 # flock6 143 -> 113 context switches a batch, stepping -0.25 s median (6 of 6 interleaved pairs).
-# All runtimes on a single thread ("handover") halved the switches but stalled runs for seconds.
+# All runtimes on a single thread ("handover") halved the switches but stalled 2 of 4 runs ~30 s.
 ZENOH_RUNTIME = "(app: (worker_threads: 1), rx: (worker_threads: 1), tx: (worker_threads: 1), " \
                 "acc: (worker_threads: 1), net: (worker_threads: 1))"
 
@@ -466,7 +466,8 @@ def run_fleet(
                 # the clock waits for a tick only when it must: to issue the next bundle, to apply a
                 # fault, at the end, and once a bundle for the progress display; the ticks between
                 # are confirmed by the next wait (progress is monotonic). Each wait is a wake-up of
-                # this thread, which cost the fleet ~0.1-0.4 ms of CPU a batch when it was every tick.
+                # this thread; with it and the progress key, the launcher's CPU during flock6
+                # stepping fell from 450-860 to 250-290 us a batch.
                 unconfirmed.append(j)
                 issue_next = len(members_of) < len(batches) and len(ticks) < j + 1 + TICK_WINDOW
                 fault_due = bool(faults) and faults[0].step <= k0 + n
