@@ -10,11 +10,14 @@ Rows (each with its goal or the anchor it is compared with):
   (8 UAVs, 4 obstacles, 1426 steps of 0.1 s, Lloyd 1000 samples x 100 iterations);
 - in-process sim wall time (`deploy.sim.run_sim`) and simulated seconds per wall second;
 - fleet wall time (`deploy.fleet.run_fleet`: start-up, stepping, report writing), Zenoh overhead per
-  lockstep step (fleet stepping minus sim stepping, per step), RSS of the edge processes;
+  lockstep step (fleet stepping minus sim stepping, per step), RSS of the edge processes; start-up
+  and stepping against issue 3's targets for this 2-vCPU machine (`FLEET_GOALS`, one process per
+  UAV); ``--agents-per-process K`` hosts K agents in each edge process instead;
 - memory of one `EdgeCore` (tracemalloc).
 
-``--quick`` skips the slow rows (1000 UAVs, N = 1000, the fleets); ``--json FILE`` saves every
-number. Timings are medians where a row repeats; the machine's load shows up in them.
+``--quick`` skips the slow rows (1000 UAVs, N = 1000, the fleets); ``--fleet-only`` measures only
+the sims and the fleets; ``--json FILE`` saves every number. Timings are medians where a row
+repeats; the machine's load shows up in them.
 """
 
 from __future__ import annotations
@@ -186,7 +189,14 @@ def _edge_rss_kb() -> list[int]:
     return out
 
 
-def fleet_run(scenario: Scenario) -> dict[str, float]:
+# issue 3's targets, set on a 2-vCPU machine for one edge process per UAV: seconds
+FLEET_GOALS: dict[str, dict[str, float]] = {
+    "flock6": {"startup_s": 2.0, "stepping_s": 4.0},
+    "deploy15": {"startup_s": 2.0, "stepping_s": 2.0},
+}
+
+
+def fleet_run(scenario: Scenario, agents_per_process: int = 1) -> dict[str, float]:
     """`run_fleet` plus the report writing of `neurotwin fleet up`, timed in parts."""
     from deploy.cli import finish_run
     from deploy.fleet import run_fleet
@@ -200,7 +210,7 @@ def fleet_run(scenario: Scenario) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="neurotwin-bench-") as tmp:
         run_dir = Path(tmp) / "run"
         t0 = time.perf_counter()
-        result = run_fleet(scenario, run_dir, on_batch=sample)
+        result = run_fleet(scenario, run_dir, on_batch=sample, agents_per_process=agents_per_process)
         t_fleet = time.perf_counter() - t0
         t1 = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):
@@ -243,8 +253,14 @@ class Row:
     ok: bool | None = None
 
 
-def run(quick: bool = False, progress=None) -> tuple[list[Row], dict]:
-    """Measure everything; returns the table rows and the raw numbers."""
+def run(quick: bool = False, progress=None, agents_per_process: int = 1,
+        fleet_only: bool = False) -> tuple[list[Row], dict]:
+    """Measure everything (``fleet_only``: the sims and the fleets); returns the table rows and
+    the raw numbers. ``agents_per_process``: edge agents hosted in each fleet edge process."""
+    if quick and fleet_only:
+        raise ValueError("--quick skips the fleets and --fleet-only measures only them: choose one")
+    if agents_per_process < 1:
+        raise ValueError(f"--agents-per-process must be >= 1 (got {agents_per_process})")
     rows: list[Row] = []
     raw: dict = {}
 
@@ -252,7 +268,32 @@ def run(quick: bool = False, progress=None) -> tuple[list[Row], dict]:
         if progress is not None:
             progress(msg)
 
-    # SNN
+    if not fleet_only:
+        _snn_rows(rows, raw, quick, say)
+        _cloud_rows(rows, raw, quick, say)
+
+    # sim
+    say("in-process sims")
+    for name in ("flock6", "deploy15"):
+        r = raw[f"sim_{name}"] = sim_run(load_builtin(name))
+        rows.append(Row("sim", f"{name} in-process wall", r["wall_s"], "s", "< 2" if name == "flock6" else "",
+                        r["wall_s"] < 2 if name == "flock6" else None))
+        rows.append(Row("sim", f"{name} simulated s per wall s", r["sim_per_wall"], "x"))
+    rows.append(Row("edge", "one EdgeCore (flock6, N=150), tracemalloc", edge_core_memory(), "kB"))
+
+    # fleet
+    if not quick:
+        for name in ("flock6", "deploy15"):
+            say(f"fleet {name} over Zenoh")
+            sc = load_builtin(name)
+            r = raw[f"fleet_{name}"] = fleet_run(sc, agents_per_process)
+            r["agents_per_process"] = agents_per_process
+            rows += fleet_rows(name, r, raw[f"sim_{name}"], sc.steps, agents_per_process)
+    return rows, raw
+
+
+def _snn_rows(rows: list[Row], raw: dict, quick: bool, say) -> None:
+    """The SNN rows: single networks, the literal reference, batches."""
     say("SNN: single networks")
     for n in (100, 150) if quick else (100, 150, 1000):
         r = raw[f"snn_single_N{n}"] = snn_single(n)
@@ -271,7 +312,9 @@ def run(quick: bool = False, progress=None) -> tuple[list[Row], dict]:
                         "<= 5 at N=150 (compiled anchor ~2.2)" if n == 150 else "",
                         r["schedule_mean_us"] <= 5 if n == 150 else None))
 
-    # cloud
+
+def _cloud_rows(rows: list[Row], raw: dict, quick: bool, say) -> None:
+    """The cloud rows: `CloudCore.step` and the plan by fleet size, the MATLAB case study redone."""
     say("cloud: control steps")
     sizes = [("flock6", 600), ("deploy15", 600), ("swarm100", 300)] + ([] if quick else [("swarm1000", 100)])
     for name, steps in sizes:
@@ -291,34 +334,36 @@ def run(quick: bool = False, progress=None) -> tuple[list[Row], dict]:
     rows.append(Row("cloud", "MATLAB cs2 redone: per control step", mr["step_mean_us"], "us",
                     "<= 132 (Octave 2650 us / 20)", mr["step_mean_us"] <= 132))
 
-    # sim
-    say("in-process sims")
-    for name in ("flock6", "deploy15"):
-        r = raw[f"sim_{name}"] = sim_run(load_builtin(name))
-        rows.append(Row("sim", f"{name} in-process wall", r["wall_s"], "s", "< 2" if name == "flock6" else "",
-                        r["wall_s"] < 2 if name == "flock6" else None))
-        rows.append(Row("sim", f"{name} simulated s per wall s", r["sim_per_wall"], "x"))
-    rows.append(Row("edge", "one EdgeCore (flock6, N=150), tracemalloc", edge_core_memory(), "kB"))
 
-    # fleet
-    if not quick:
-        for name in ("flock6", "deploy15"):
-            say(f"fleet {name} over Zenoh")
-            sc = load_builtin(name)
-            r = raw[f"fleet_{name}"] = fleet_run(sc)
-            s = raw[f"sim_{name}"]
-            overhead = 1e6 * (r["stepping_s"] - s["stepping_s"]) / sc.steps
-            raw[f"fleet_{name}"]["zenoh_overhead_us_per_step"] = overhead
-            rows.append(Row("fleet", f"{name} wall (start-up + stepping + report)", r["wall_s"], "s"))
-            rows.append(Row("fleet", f"{name} start-up", r["startup_s"], "s"))
-            rows.append(Row("fleet", f"{name} stepping", r["stepping_s"], "s"))
-            rows.append(Row("fleet", f"{name} stop and collect (processes, summaries)", r["stop_s"], "s"))
-            rows.append(Row("fleet", f"{name} report writing", r["report_s"], "s"))
-            rows.append(Row("fleet", f"{name} Zenoh overhead per lockstep step", overhead, "us",
-                            "anchor: round trip ~97 us, put ~2-3 us"))
-            rows.append(Row("fleet", f"{name} simulated s per wall s", r["sim_per_wall"], "x"))
-            rows.append(Row("fleet", f"{name} edge process RSS (median)", r["edge_rss_mb"], "MB"))
-    return rows, raw
+def fleet_rows(name: str, fleet: dict[str, float], sim: dict[str, float], steps: int,
+               agents_per_process: int = 1) -> list[Row]:
+    """The table rows of one fleet run (``fleet``: `fleet_run`'s numbers, ``sim``: `sim_run`'s).
+    Adds ``zenoh_overhead_us_per_step`` to ``fleet``. Start-up and stepping are judged against
+    `FLEET_GOALS`, which hold for one process per UAV only: with more, the goal is shown, unjudged."""
+    overhead = 1e6 * (fleet["stepping_s"] - sim["stepping_s"]) / steps
+    fleet["zenoh_overhead_us_per_step"] = overhead
+    hosting = "" if agents_per_process == 1 else f" ({agents_per_process} agents a process)"
+    goals = FLEET_GOALS.get(name, {})
+
+    def judged(key: str, what: str) -> Row:
+        goal = goals.get(key)
+        if goal is None:
+            return Row("fleet", f"{name} {what}{hosting}", fleet[key], "s")
+        if agents_per_process != 1:
+            return Row("fleet", f"{name} {what}{hosting}", fleet[key], "s", f"(<= {goal:g} at 1 a process)")
+        return Row("fleet", f"{name} {what}", fleet[key], "s", f"<= {goal:g} (issue 3)", fleet[key] <= goal)
+
+    return [
+        Row("fleet", f"{name} wall (start-up + stepping + report){hosting}", fleet["wall_s"], "s"),
+        judged("startup_s", "start-up"),
+        judged("stepping_s", "stepping"),
+        Row("fleet", f"{name} stop and collect (processes, summaries)", fleet["stop_s"], "s"),
+        Row("fleet", f"{name} report writing", fleet["report_s"], "s"),
+        Row("fleet", f"{name} Zenoh overhead per lockstep step", overhead, "us",
+            "anchor: round trip ~97 us, put ~2-3 us"),
+        Row("fleet", f"{name} simulated s per wall s", fleet["sim_per_wall"], "x"),
+        Row("fleet", f"{name} edge process RSS (median)", fleet["edge_rss_mb"], "MB"),
+    ]
 
 
 def render(rows: list[Row], title: str = "neurotwin bench"):
@@ -340,7 +385,8 @@ def render(rows: list[Row], title: str = "neurotwin bench"):
     return table
 
 
-def main(quick: bool = False, json_path: Path | None = None, console=None) -> int:
+def main(quick: bool = False, json_path: Path | None = None, console=None, agents_per_process: int = 1,
+         fleet_only: bool = False) -> int:
     from rich.console import Console
 
     console = console or Console()
@@ -348,13 +394,17 @@ def main(quick: bool = False, json_path: Path | None = None, console=None) -> in
         console = Console(width=140)  # a piped or captured table keeps its rows on one line
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
-    rows, raw = run(quick=quick, progress=lambda m: console.print(f"[dim]measuring {m} ...[/]"))
-    console.print(render(rows, f"neurotwin bench{' --quick' if quick else ''} ({os.cpu_count()} cores, "
+    rows, raw = run(quick=quick, progress=lambda m: console.print(f"[dim]measuring {m} ...[/]"),
+                    agents_per_process=agents_per_process, fleet_only=fleet_only)
+    flags = "".join((" --quick" if quick else "", " --fleet-only" if fleet_only else "",
+                     f" --agents-per-process {agents_per_process}" if agents_per_process != 1 else ""))
+    console.print(render(rows, f"neurotwin bench{flags} ({os.cpu_count()} cores, "
                                f"1-min load {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end)"))
     console.print(f"[dim]{time.perf_counter() - t0:.0f} s in all[/]")
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps({"rows": [dataclasses.asdict(r) for r in rows], "raw": raw,
-                                         "quick": quick, "load": os.getloadavg()}, indent=2, default=float))
+        json_path.write_text(json.dumps({"rows": [dataclasses.asdict(r) for r in rows], "raw": raw, "quick": quick,
+                                         "fleet_only": fleet_only, "agents_per_process": agents_per_process,
+                                         "load": os.getloadavg()}, indent=2, default=float))
         console.print(f"saved {json_path}")
     return 0

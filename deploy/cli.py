@@ -529,11 +529,20 @@ def sweep_cmd(
 def bench(
     quick: Annotated[bool, typer.Option("--quick", help="Skip the slow rows (1000 UAVs, N=1000, the fleets).")] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="Also save every number to this JSON file.")] = None,
+    fleet_only: Annotated[bool, typer.Option("--fleet-only", help="Measure only the in-process sims and the "
+                                             "fleets (a few minutes less).")] = False,
+    agents_per_process: Annotated[int, typer.Option(
+        "--agents-per-process", min=1,
+        help="Edge agents hosted in each fleet edge process (1: one process per UAV, as issue 3's "
+             "targets assume).")] = 1,
 ) -> None:
-    """Measure SNN, cloud, sim and fleet costs and print them against their goals (issue 7)."""
+    """Measure SNN, cloud, sim and fleet costs and print them against their goals (issues 3, 7)."""
     from deploy.bench import main as bench_main
 
-    raise typer.Exit(bench_main(quick=quick, json_path=json_out, console=console))
+    if quick and fleet_only:
+        fail("--quick skips the fleets and --fleet-only measures only them: choose one")
+    raise typer.Exit(bench_main(quick=quick, json_path=json_out, console=console,
+                                agents_per_process=agents_per_process, fleet_only=fleet_only))
 
 
 from deploy.chaos_cli import chaos_app  # noqa: E402 - the chaos sub-app (issue 4)
