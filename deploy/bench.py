@@ -354,7 +354,7 @@ def fleet_rows(name: str, fleet: dict[str, float], sim: dict[str, float], steps:
         return Row("fleet", f"{name} {what}", fleet[key], "s", f"<= {goal:g} (issue 3)", fleet[key] <= goal)
 
     return [
-        Row("fleet", f"{name} wall (start-up + stepping + report){hosting}", fleet["wall_s"], "s"),
+        Row("fleet", f"{name} wall (start-up + stepping + report)", fleet["wall_s"], "s"),
         judged("startup_s", "start-up"),
         judged("stepping_s", "stepping"),
         Row("fleet", f"{name} stop and collect (processes, summaries)", fleet["stop_s"], "s"),

@@ -45,7 +45,7 @@ def test_shared_processes_show_the_target_unjudged() -> None:
     stepping = row(rows, "flock6 stepping")
     assert stepping.ok is None  # the target is for one process per UAV
     assert "3 agents a process" in stepping.what and "1 a process" in stepping.goal
-    assert "3 agents a process" in row(rows, "flock6 wall").what
+    assert "3 agents a process" in row(rows, "flock6 start-up").what
 
 
 def test_overhead_per_step_is_fleet_minus_sim_stepping() -> None:
