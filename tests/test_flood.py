@@ -32,9 +32,10 @@ import pytest
 
 from common import auth, harness
 from common import protocol as P
+from common.clock import batch_plan
 from common.scenario import load_builtin
 from common.transport import ZenohTransport, free_loopback_port
-from deploy.fleet import run_fleet
+from deploy.fleet import TICK_WINDOW, run_fleet
 from deploy.sim import run_sim
 from tests import helpers
 
@@ -193,7 +194,14 @@ class Flood:
 
 
 def test_flood_leaves_flight_identical_and_is_counted(router, tmp_path):
-    sc = load_builtin("flock6").with_steps(120)
+    sc = load_builtin("flock6").with_steps(240)  # ticks: 50 of one step, 38 of five, then the stop tick
+    # the flood stops while the stop tick is surely not out: the clock sends ticks up to TICK_WINDOW
+    # past the last one it saw done, so at step 100 (tick 60) at most up to tick 76, and the stop is
+    # tick 88. Then the router drains its backlog to the edges, so every flood message is counted
+    # before an edge sends its summary at the stop tick (stopping 20 steps before the end was too
+    # late once the services ran up to 16 ticks ahead: a few messages came after the summaries)
+    stop_at = 100
+    assert len(batch_plan(sc.schedule, stop_at)) + TICK_WINDOW < len(batch_plan(sc.schedule, sc.steps))
     flood = Flood(router, sc.n_uavs)
     holder = {}
 
@@ -202,9 +210,9 @@ def test_flood_leaves_flight_identical_and_is_counted(router, tmp_path):
         if not holder.get("started"):
             holder["started"] = True
             flood.thread.start()
-        if done >= sc.steps - 20 and not flood.stop.is_set():  # stop with a few batches to go, and let the
-            flood.stop.set()                                    # router drain its backlog to the edges, so
-            flood.thread.join(10)                               # every message is counted before the stop tick
+        if done >= stop_at and not flood.stop.is_set():
+            flood.stop.set()
+            flood.thread.join(10)
             time.sleep(1.0)
 
     try:
