@@ -204,6 +204,9 @@ def fleet_up(
                                          help="With --realtime: simulated seconds per wall second.")] = 1.0,
     agents_per_process: Annotated[int, typer.Option("--agents-per-process", min=1,
                                                     help="Edge agents hosted by one OS process.")] = 1,
+    fork: Annotated[bool, typer.Option("--fork/--no-fork", help="Fork the cloud and edge processes from one "
+                                       "preloaded interpreter (start-up ~2x faster), or start each as a fresh "
+                                       "interpreter.")] = True,
 ) -> None:
     """Start a router (unless --connect), the cloud and one edge process per UAV, and fly the scenario.
 
@@ -223,7 +226,7 @@ def fleet_up(
     t0 = time.perf_counter()
     try:
         options = {"connect": connect, "fleet": fleet, "log_level": log_level, "realtime": realtime, "speed": speed,
-                   "agents_per_process": agents_per_process}
+                   "agents_per_process": agents_per_process, "fork_services": fork}
         if quiet:
             result = run_fleet(sc, run_dir, **options)
         else:

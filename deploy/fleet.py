@@ -54,6 +54,7 @@ from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario, dumps
 from common.transport import ZenohTransport, free_loopback_port
 from deploy.sim import LinkCounters, SimResult
+from deploy.zygote import ForkedProcess, Zygote, ZygoteError, fork_safe_env
 
 log = logging.getLogger("neurotwin.fleet")
 
@@ -83,7 +84,7 @@ class FleetError(RuntimeError):
 @dataclass
 class ManagedProcess:
     name: str
-    popen: subprocess.Popen
+    popen: subprocess.Popen | ForkedProcess
     log_path: Path
     planned_exit: bool = False
 
@@ -93,6 +94,14 @@ class ManagedProcess:
         except OSError:
             return ""
         return "\n".join(text[-lines:])
+
+
+def child_env() -> dict[str, str]:
+    """The environment of every process the launcher starts (the user's own settings win): one
+    worker thread per Zenoh runtime (`ZENOH_RUNTIME`), numpy's BLAS on one thread (`deploy.zygote`)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+    return fork_safe_env(env)
 
 
 def _die_with_parent() -> None:
@@ -111,18 +120,40 @@ class ProcessGroup:
 
     log_dir: Path
     procs: list[ManagedProcess] = field(default_factory=list)
+    zygote: Zygote | None = None  # set: services (`python -m deploy.process ...`) are forked from it
+
+    def start_zygote(self, run_dir: Path) -> None:
+        """Start a zygote (`deploy.zygote`) to fork the services from; its preload runs meanwhile."""
+        self.zygote = Zygote.start(run_dir, self.log_dir / "zygote.log", child_env(), preexec_fn=_die_with_parent)
 
     def start(self, name: str, argv: list[str]) -> ManagedProcess:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
-        with open(log_path, "ab") as log:  # append: a restarted process keeps its predecessor's log
-            env = dict(os.environ, PYTHONUNBUFFERED="1")
-            env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # the user's own setting wins
-            popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                     start_new_session=True, preexec_fn=_die_with_parent)
+        popen = self._fork(name, argv, log_path)
+        if popen is None:
+            with open(log_path, "ab") as log:  # append: a restarted process keeps its predecessor's log
+                popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                         env=child_env(), start_new_session=True, preexec_fn=_die_with_parent)
         proc = ManagedProcess(name, popen, log_path)
         self.procs.append(proc)
         return proc
+
+    def _fork(self, name: str, argv: list[str], log_path: Path) -> ForkedProcess | None:
+        """A service forked from the zygote, or None (no zygote, not a service, or the zygote failed:
+        then it is closed and every later process starts as a fresh interpreter)."""
+        if self.zygote is None or argv[:3] != [sys.executable, "-m", "deploy.process"]:
+            return None
+        try:
+            return self.zygote.fork(name, argv[2], argv[3:], log_path)
+        except ZygoteError as exc:
+            log.warning("zygote: %s; starting fresh interpreters instead", exc)
+            self.close_zygote()
+            return None
+
+    def close_zygote(self) -> None:
+        zygote, self.zygote = self.zygote, None
+        if zygote is not None:
+            zygote.close()
 
     stopping: bool = False  # set once the stop tick is out: services then exit 0 by themselves
     recorder: FleetRecorder | None = None
@@ -159,6 +190,7 @@ class ProcessGroup:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.popen.pid, signal.SIGKILL)
                 p.popen.wait(timeout=5)
+        self.close_zygote()
 
 
 class FleetRecorder:
@@ -363,8 +395,13 @@ def run_fleet(
     realtime: bool = False,
     speed: float = 1.0,
     agents_per_process: int = 1,
+    fork_services: bool = True,
 ) -> SimResult:
     """Launch and run the whole fleet; returns the same result type as `deploy.sim.run_sim`.
+
+    ``fork_services``: fork the cloud and edge processes from one preloaded interpreter
+    (`deploy.zygote`: the same processes, each its own, without ~0.25 s of imports each); False
+    starts every one as a fresh interpreter.
 
     ``process_faults`` (`chaos.experiment.ProcessFault`: ``kill`` = SIGKILL, ``pause`` = SIGSTOP,
     ``resume`` = SIGCONT, ``restart`` = kill if running and start again) are applied as the run
@@ -389,6 +426,8 @@ def run_fleet(
         raise FleetError(f"--agents-per-process must be >= 1 (got {agents_per_process})")
     applied: list[dict] = []
     try:
+        if fork_services:  # first: its preload runs while the router starts
+            procs.start_zygote(run_dir)
         if connect is None:
             endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
             argv["router"] = python_argv("deploy.router", "--listen", endpoint)

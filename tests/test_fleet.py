@@ -51,7 +51,8 @@ def test_fleet_leaves_no_process_and_writes_logs(fleet_and_sim):
     run_dir, _, _ = fleet_and_sim
     assert not processes_mentioning(str(run_dir))
     logs = sorted(p.name for p in (run_dir / "logs").iterdir())
-    assert logs == sorted(["router.log", "cloud.log"] + [f"edge{i}.log" for i in range(1, 7)])
+    # the services were forked from the zygote (deploy.zygote), which logs only its own trouble
+    assert logs == sorted(["router.log", "cloud.log", "zygote.log"] + [f"edge{i}.log" for i in range(1, 7)])
 
 
 def test_dead_edge_is_reported_with_name_and_status(short_flock, tmp_path):
@@ -107,10 +108,12 @@ def test_realtime_fleet_flies_close_to_the_lockstep_reference(short_flock, tmp_p
 
 
 def test_agents_sharing_a_host_process_give_the_same_run(short_flock, fleet_and_sim, tmp_path):
+    # also the fresh-interpreter path (no zygote): same run
     _, _, sim = fleet_and_sim
-    hosted = run_fleet(short_flock, tmp_path, agents_per_process=3)
+    hosted = run_fleet(short_flock, tmp_path, agents_per_process=3, fork_services=False)
     assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["cloud.log", "edges1-3.log", "edges4-6.log",
                                                                      "router.log"]
+    assert not processes_mentioning(str(tmp_path))
     assert np.array_equal(hosted.record.spikes, sim.record.spikes)
     np.testing.assert_allclose(hosted.record.edge_p, sim.record.edge_p, rtol=0, atol=1e-12)
 
