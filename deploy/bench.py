@@ -151,21 +151,28 @@ def sim_run(scenario: Scenario) -> dict[str, float]:
             "sim_per_wall": scenario.steps * scenario.dt / step}
 
 
-def _edge_rss_kb() -> list[int]:
-    """VmRSS (kB) of the edge-agent processes among this process's descendants."""
+def _edge_memory_kb() -> tuple[list[int], list[int]]:
+    """VmRSS and Pss (kB) of the edge-agent processes among this process's descendants: started
+    as ``python -m deploy.process edge``, or forked from the zygote (``comm`` ``edge<id>``). Pss
+    splits pages shared with the zygote and the other services among them; RSS counts them whole."""
     me = os.getpid()
     parents: dict[int, int] = {}
-    cmd: dict[int, str] = {}
+    edges: set[int] = set()
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
             continue
         try:
+            pid = int(entry)
             with open(f"/proc/{entry}/stat") as f:
-                parents[int(entry)] = int(f.read().rsplit(")", 1)[1].split()[1])
+                parents[pid] = int(f.read().rsplit(")", 1)[1].split()[1])
             with open(f"/proc/{entry}/cmdline", "rb") as f:
-                cmd[int(entry)] = f.read().replace(b"\0", b" ").decode(errors="replace")
+                line = f.read().replace(b"\0", b" ").decode(errors="replace")
+            with open(f"/proc/{entry}/comm") as f:
+                comm = f.read().strip()
         except (OSError, IndexError, ValueError):
             continue
+        if ("deploy.process" in line and " edge " in f" {line} ") or comm.startswith("edge"):
+            edges.add(pid)
 
     def descends(pid: int) -> bool:
         for _ in range(10):
@@ -176,17 +183,18 @@ def _edge_rss_kb() -> list[int]:
                 return False
         return False
 
-    out = []
-    for pid, line in cmd.items():
-        if "deploy.process" in line and " edge " in f" {line} " and descends(pid):
+    rss, pss = [], []
+    for pid in sorted(p for p in edges if descends(p)):
+        for path, key, into in ((f"/proc/{pid}/status", "VmRSS:", rss), (f"/proc/{pid}/smaps_rollup", "Pss:", pss)):
             try:
-                with open(f"/proc/{pid}/status") as f:
+                with open(path) as f:
                     for row in f:
-                        if row.startswith("VmRSS:"):
-                            out.append(int(row.split()[1]))
+                        if row.startswith(key):
+                            into.append(int(row.split()[1]))
+                            break
             except OSError:
                 pass
-    return out
+    return rss, pss
 
 
 # issue 3's targets, set on a 2-vCPU machine for one edge process per UAV: seconds
@@ -202,10 +210,13 @@ def fleet_run(scenario: Scenario, agents_per_process: int = 1) -> dict[str, floa
     from deploy.fleet import run_fleet
 
     rss: list[int] = []
+    pss: list[int] = []
 
     def sample(done: int, _rec) -> None:
         if not rss and done >= min(100, scenario.steps):
-            rss.extend(_edge_rss_kb())
+            r, p = _edge_memory_kb()
+            rss.extend(r)
+            pss.extend(p)
 
     with tempfile.TemporaryDirectory(prefix="neurotwin-bench-") as tmp:
         run_dir = Path(tmp) / "run"
@@ -221,7 +232,8 @@ def fleet_run(scenario: Scenario, agents_per_process: int = 1) -> dict[str, floa
     return {"wall_s": t_fleet + t_report, "startup_s": startup, "stepping_s": step,
             "stop_s": t_fleet - startup - step, "report_s": t_report, "steps": scenario.steps,
             "sim_per_wall": scenario.steps * scenario.dt / step,
-            "edge_rss_mb": (float(np.median(rss)) / 1024.0) if rss else math.nan}
+            "edge_rss_mb": (float(np.median(rss)) / 1024.0) if rss else math.nan,
+            "edge_pss_mb": (float(np.median(pss)) / 1024.0) if pss else math.nan}
 
 
 def edge_core_memory(name: str = "flock6") -> float:
@@ -363,6 +375,7 @@ def fleet_rows(name: str, fleet: dict[str, float], sim: dict[str, float], steps:
             "anchor: round trip ~97 us, put ~2-3 us"),
         Row("fleet", f"{name} simulated s per wall s", fleet["sim_per_wall"], "x"),
         Row("fleet", f"{name} edge process RSS (median)", fleet["edge_rss_mb"], "MB"),
+        Row("fleet", f"{name} edge process PSS (median; shared pages split)", fleet.get("edge_pss_mb", math.nan), "MB"),
     ]
 
 

@@ -151,9 +151,13 @@ class ProcessGroup:
             return None
 
     def close_zygote(self) -> None:
+        """End the zygote; its log stays only if it has something in it (a failed preload)."""
         zygote, self.zygote = self.zygote, None
         if zygote is not None:
             zygote.close()
+            with contextlib.suppress(OSError):
+                if zygote.log_path.stat().st_size == 0:
+                    zygote.log_path.unlink()
 
     stopping: bool = False  # set once the stop tick is out: services then exit 0 by themselves
     recorder: FleetRecorder | None = None

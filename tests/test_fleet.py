@@ -51,8 +51,8 @@ def test_fleet_leaves_no_process_and_writes_logs(fleet_and_sim):
     run_dir, _, _ = fleet_and_sim
     assert not processes_mentioning(str(run_dir))
     logs = sorted(p.name for p in (run_dir / "logs").iterdir())
-    # the services were forked from the zygote (deploy.zygote), which logs only its own trouble
-    assert logs == sorted(["router.log", "cloud.log", "zygote.log"] + [f"edge{i}.log" for i in range(1, 7)])
+    # the services were forked from the zygote (deploy.zygote), whose log is kept only if not empty
+    assert logs == sorted(["router.log", "cloud.log"] + [f"edge{i}.log" for i in range(1, 7)])
 
 
 def test_dead_edge_is_reported_with_name_and_status(short_flock, tmp_path):

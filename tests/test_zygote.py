@@ -133,6 +133,7 @@ def test_the_launcher_falls_back_to_fresh_interpreters(tmp_path, caplog):
         assert proc.popen.wait(timeout=30) == 0
         assert "usage: python -m deploy.process" in proc.log_path.read_text()
         assert any("starting fresh interpreters" in r.message for r in caplog.records)
+        assert "no_such_module_x" in (tmp_path / "zygote.log").read_text()  # its log is kept: not empty
     finally:
         procs.stop_all()
 
@@ -151,3 +152,4 @@ def test_only_services_are_forked(tmp_path):
     finally:
         procs.stop_all()
     assert procs.zygote is None
+    assert not (tmp_path / "logs" / "zygote.log").exists()  # it had nothing to say
