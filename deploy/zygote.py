@@ -35,6 +35,7 @@ import signal
 import subprocess
 import sys
 import threading
+import traceback
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -149,7 +150,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     zygote = os.getpid()
     request, wake_r, wake_w = _serve([m for m in args.preload.split(",") if m])
-    return _become(request, zygote, wake_r, wake_w)
+    try:
+        code = _become(request, zygote, wake_r, wake_w)
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    _exit_fast(code)
+    return code  # pragma: no cover - _exit_fast does not return
+
+
+def _exit_fast(code: int) -> None:
+    """End a forked service without the interpreter's teardown of the zygote's whole preload
+    (scipy and all: ~0.12 s of CPU a process, measured; 16 of them doubled deploy15's stop). The
+    steps of a normal exit that matter are kept: non-daemon threads joined and their atexit hooks
+    run (`threading._shutdown`, as at interpreter exit), `atexit` hooks, logging and stdio flushed."""
+    import atexit
+
+    threading._shutdown()  # type: ignore[attr-defined]
+    atexit._run_exitfuncs()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 # --------------------------------------------------------------------------- the launcher's side

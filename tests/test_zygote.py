@@ -68,6 +68,15 @@ def test_a_service_that_raises_exits_1_with_its_traceback_in_its_log(zygote, tmp
     assert "RuntimeError: the probe was told to fail" in log.read_text()
 
 
+def test_a_service_exits_like_an_interpreter_threads_joined_hooks_run_output_flushed(zygote, tmp_path):
+    log = tmp_path / "late.log"
+    assert zygote.fork("late", PROBE, ["late"], log).wait(timeout=10) == 4
+    text = log.read_text()
+    assert "thread finished" in text and "atexit hook ran" in text and "buffered line, no flush" in text
+    assert text.index("thread finished") < text.index("atexit hook ran")  # threads first, as at exit
+    assert zygote.fork("sysexit", PROBE, ["sysexit", "5"], tmp_path / "s.log").wait(timeout=10) == 5
+
+
 def test_children_see_the_launchers_environment(zygote, tmp_path, monkeypatch):
     log = tmp_path / "env.log"
     assert zygote.fork("env", PROBE, ["env", "ZENOH_RUNTIME", "OPENBLAS_NUM_THREADS"], log).wait(timeout=10) == 0

@@ -4,12 +4,15 @@
     sleep S       sleep S seconds, then return 0
     env NAME...   print NAME=value for each
     raise         raise RuntimeError
+    late          register an atexit hook and start a thread that prints after main returned
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 import sys
+import threading
 import time
 
 
@@ -27,4 +30,11 @@ def main(argv: list[str]) -> int:
         return 0
     if what == "raise":
         raise RuntimeError("the probe was told to fail")
+    if what == "late":
+        atexit.register(lambda: print("atexit hook ran", flush=True))
+        threading.Thread(target=lambda: (time.sleep(0.3), print("thread finished", flush=True))).start()
+        print("buffered line, no flush")  # the exit must flush it
+        return 4
+    if what == "sysexit":
+        sys.exit(int(argv[1]))
     return 2
