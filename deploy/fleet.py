@@ -96,6 +96,13 @@ class ManagedProcess:
         return "\n".join(text[-lines:])
 
 
+# Every process the launcher starts gets its own process group (the launcher signals it with
+# killpg; a Ctrl-C in the terminal reaches only the launcher, which stops them all) but stays in the
+# launcher's session. A session of its own (setsid), as before, also put each process in its own
+# scheduler autogroup (Linux's CONFIG_SCHED_AUTOGROUP, on here): 9-17 groups taking turns on 2 CPUs
+# cost flock6 stepping 0.48 s (6 of 6 interleaved pairs; deploy15 0.30 s, 4 of 4) and 0.65 s of CPU.
+
+
 def child_env() -> dict[str, str]:
     """The environment of every process the launcher starts (the user's own settings win): one
     worker thread per Zenoh runtime (`ZENOH_RUNTIME`), numpy's BLAS on one thread (`deploy.zygote`)."""
@@ -133,7 +140,7 @@ class ProcessGroup:
         if popen is None:
             with open(log_path, "ab") as log:  # append: a restarted process keeps its predecessor's log
                 popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                         env=child_env(), start_new_session=True, preexec_fn=_die_with_parent)
+                                         env=child_env(), process_group=0, preexec_fn=_die_with_parent)
         proc = ManagedProcess(name, popen, log_path)
         self.procs.append(proc)
         return proc

@@ -4,7 +4,7 @@ A fresh ``python -m deploy.process`` spends ~0.25 s of CPU before it does anythi
 the interpreter, numpy, Zenoh, msgpack, our modules (the cloud also scipy). `fleet up` starts
 1 + N of them at once on a 2-vCPU machine, so start-up was that CPU divided by two (deploy15:
 17 processes, ~5 s of CPU, 2.7 s). The zygote imports all of it once, then forks every service
-from itself: each one is still its own OS process (its own PID, session, Zenoh session and log;
+from itself: each one is still its own OS process (its own PID, process group, Zenoh session and log;
 `kill`, `pause` and `restart` faults work on it as before), it only skips the imports.
 
 Fork safety: a process must not fork while other threads run (their locks would be copied
@@ -121,7 +121,7 @@ def _become(request: dict, zygote: int, wake_r: int, wake_w: int) -> int:
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
     os.close(wake_r)
     os.close(wake_w)
-    os.setsid()  # its own process group: the launcher signals it with killpg, as a Popen'd one
+    os.setpgid(0, 0)  # its own process group (killpg), in the launcher's session (why: above deploy.fleet.child_env)
     libc = ctypes.CDLL(None, use_errno=True)
     libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
     if os.getppid() != zygote:  # the zygote died between the fork and the prctl
@@ -231,7 +231,7 @@ class Zygote:
             popen = subprocess.Popen([sys.executable, "-m", "deploy.zygote", "--run-dir", str(run_dir),
                                       "--preload", ",".join(preload)],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=dict(env),
-                                     start_new_session=True, preexec_fn=preexec_fn)
+                                     process_group=0, preexec_fn=preexec_fn)
         return cls(popen, log_path)
 
     @property

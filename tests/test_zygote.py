@@ -41,7 +41,8 @@ def test_a_forked_service_is_its_own_process_with_its_log_and_exit_status(zygote
     child = zygote.fork("probe-one", PROBE, ["exit", "3"], log)
     assert child.wait(timeout=10) == 3 and child.poll() == 3 and child.returncode == 3
     text = log.read_text()
-    assert f"pid={child.pid} pgid={child.pid}" in text  # its own session and process group
+    # its own process group (the launcher's killpg), in the launcher's session (one scheduler autogroup)
+    assert f"pid={child.pid} pgid={child.pid} sid={os.getsid(0)}" in text
     assert child.pid not in (os.getpid(), zygote.pid)
     assert "argv=['tests.zygote_probe', 'exit', '3']" in text
 
@@ -151,9 +152,11 @@ def test_only_services_are_forked(tmp_path):
     procs = ProcessGroup(tmp_path / "logs")
     procs.start_zygote(tmp_path)
     try:
-        other = procs.start("other", [sys.executable, "-c", "import os; print(os.getppid())"])
+        other = procs.start("other", [sys.executable, "-c",
+                                      "import os; print(os.getppid(), os.getpgid(0) == os.getpid(), os.getsid(0))"])
         assert other.popen.wait(timeout=30) == 0
-        assert int(other.log_path.read_text()) == os.getpid()  # Popen'd by the launcher itself
+        # Popen'd by the launcher itself, in its own process group and the launcher's session
+        assert other.log_path.read_text().split() == [str(os.getpid()), "True", str(os.getsid(0))]
         svc = procs.start("svc", python_argv("deploy.process", "--help"))
         assert svc.popen.wait(timeout=30) == 0
         assert Path(f"/proc/{svc.popen.pid}").exists() is False

@@ -18,7 +18,7 @@ import time
 
 def main(argv: list[str]) -> int:
     what = argv[0]
-    print(f"probe pid={os.getpid()} pgid={os.getpgid(0)} argv={sys.argv}", flush=True)
+    print(f"probe pid={os.getpid()} pgid={os.getpgid(0)} sid={os.getsid(0)} argv={sys.argv}", flush=True)
     if what == "exit":
         return int(argv[1])
     if what == "sleep":
