@@ -15,10 +15,10 @@ tick's seq; it is also the acknowledgement). The full per-step flight log goes t
 ``sim/edge/<id>/log`` in chunks of ``LOG_CHUNK_STEPS`` steps and at the stop tick.
 
 Resilience: a tick seen again (the clock re-sends ticks after a loss) makes the edge re-send its
-telemetry for it; when the cloud's token (re)appears the edge re-sends its latest telemetry (a
-restarted cloud resumes from it); with a checkpoint path the edge saves its SNN and plant state
-atomically every ``CHECKPOINT_EVERY`` steps and a restarted edge resumes from it (the plant from
-where the physical UAV is: a small plant-state file written every batch).
+telemetry for it; when the cloud's token (re)appears the edge re-sends the telemetry it keeps
+(``CACHE_TICKS`` ticks; a restarted cloud resumes from it); with a checkpoint path the edge saves
+its SNN and plant state atomically every ``CHECKPOINT_EVERY`` steps and a restarted edge resumes
+from it (the plant from where the physical UAV is: a small plant-state file written every batch).
 """
 
 from __future__ import annotations
@@ -167,10 +167,13 @@ class EdgeService(ServiceShell):
         with self._cond:
             back = alive and self._cloud_gone  # a cloud that was gone is back (restart, router restart)
             self._cloud_gone = not alive
-            latest = next(reversed(self._tele.values())) if (back and self._tele) else None
+            cached = list(self._tele.values()) if back else []
             self._cond.notify_all()
-        if latest is not None:  # a (re)started cloud resumes from our latest telemetry
-            self._put_state(latest)
+        # a (re)started cloud resumes from our telemetry: all we keep, oldest first, not only the latest --
+        # it resumes at the tick the clock names, and while it was down we may have stepped past that
+        # tick's predecessor, whose telemetry it then waits for (for WAIT_S, and the fleet with it)
+        for payload in cached:
+            self._put_state(payload)
         if not alive:  # the clock now follows the edges' acks: say how far we got
             self._ack(self._done_tick)
         self._pump()
