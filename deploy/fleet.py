@@ -656,14 +656,19 @@ def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], hosts: 
     if fault.target == "router" and fault.action in ("kill", "restart") and procs.recorder is not None:
         with procs.recorder.cond:
             procs.recorder.alive_before_router = set(procs.recorder.alive)
+    # a process that died since the poll is gone at once when the zygote forked it (it reaps its
+    # children; a Popen'd one stays a zombie until polled): the signal then finds no one
     if fault.action in ("kill", "restart") and alive:
         proc.planned_exit = True
-        os.killpg(proc.popen.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.popen.pid, signal.SIGKILL)
         proc.popen.wait(timeout=10)
     elif fault.action == "pause" and alive:
-        os.killpg(proc.popen.pid, signal.SIGSTOP)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.popen.pid, signal.SIGSTOP)
     elif fault.action == "resume" and alive:
-        os.killpg(proc.popen.pid, signal.SIGCONT)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.popen.pid, signal.SIGCONT)
     elif fault.action not in ("kill", "pause", "resume", "restart"):
         raise FleetError(f"unknown process fault action {fault.action!r}")
     if fault.action == "restart":

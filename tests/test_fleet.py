@@ -59,7 +59,8 @@ def test_dead_edge_is_reported_with_name_and_status(short_flock, tmp_path):
     def kill_edge(done, recorder):
         # early in the run: the services may be up to TICK_WINDOW ticks past the clock's view of
         # progress, so a kill at the clock's step 60 of 120 could come after the run was over
-        if done >= 20:
+        if done >= 20 and not procs_holder.get("killed"):  # once: a forked edge is reaped at once, then gone
+            procs_holder["killed"] = 1
             os.kill(procs_holder["pid"], 9)
 
     procs_holder: dict[str, int] = {}
