@@ -20,20 +20,31 @@ def _tick(sc, seq: int, cloud_up: bool) -> protocol.Tick:
     return protocol.Tick(seq=seq, step0=k0, n=n, need_states={}, active=tuple(sc.uav_ids), cloud_up=cloud_up)
 
 
-def test_a_returning_cloud_gets_all_the_kept_telemetry_oldest_first():
-    sc = load_builtin("flock6").with_steps(200)
+def _edge_and_cloud_side(steps: int, uav: int) -> tuple[EdgeService, LocalTransport, list[int]]:
+    """An edge stepping inline on an in-memory bus, the cloud's side of the bus, and the telemetry
+    seqs the cloud's side hears from the edge."""
+    sc = load_builtin("flock6").with_steps(steps)
     bus = LocalBus()
-    cloud_side, edge_t = LocalTransport(bus), LocalTransport(bus)
+    cloud_side = LocalTransport(bus)
     seen: list[int] = []
-    cloud_side.subscribe(protocol.state_key(FLEET, 3),
-                         lambda key, payload: seen.append(protocol.decode_state(payload, uav=3).seq))
-    token = cloud_side.declare_token(protocol.cloud_alive_key(FLEET))
-    edge = EdgeService(edge_t, sc, 3, FLEET)
+    cloud_side.subscribe(protocol.state_key(FLEET, uav),
+                         lambda key, payload: seen.append(protocol.decode_state(payload, uav=uav).seq))
+    return EdgeService(LocalTransport(bus), sc, uav, FLEET), cloud_side, seen
+
+
+def _fly(edge: EdgeService, ticks: int) -> None:
+    """Hand the edge ``ticks`` cloud-down ticks in one bundle (it steps them inline)."""
     edge._inline = True
+    bundle = protocol.TickBundle(tuple(_tick(edge.scenario, s, False) for s in range(ticks)))
+    edge._on_tick(protocol.tick_key(FLEET), bundle.encode())
+
+
+def test_a_returning_cloud_gets_all_the_kept_telemetry_oldest_first():
+    edge, cloud_side, seen = _edge_and_cloud_side(200, 3)
+    token = cloud_side.declare_token(protocol.cloud_alive_key(FLEET))
     token.undeclare()  # the cloud dies; the edge flies its ticks without references
     ticks = CACHE_TICKS + 4
-    bundle = protocol.TickBundle(tuple(_tick(sc, s, False) for s in range(ticks)))
-    edge._on_tick(protocol.tick_key(FLEET), bundle.encode())
+    _fly(edge, ticks)
     assert seen == list(range(ticks))  # one telemetry message per batch (nobody heard them: the cloud was down)
     seen.clear()
     cloud_side.declare_token(protocol.cloud_alive_key(FLEET))  # a restarted cloud
@@ -42,15 +53,8 @@ def test_a_returning_cloud_gets_all_the_kept_telemetry_oldest_first():
 
 
 def test_a_cloud_that_was_never_gone_gets_no_resend():
-    sc = load_builtin("flock6").with_steps(100)
-    bus = LocalBus()
-    cloud_side, edge_t = LocalTransport(bus), LocalTransport(bus)
-    seen: list[int] = []
-    cloud_side.subscribe(protocol.state_key(FLEET, 2),
-                         lambda key, payload: seen.append(protocol.decode_state(payload, uav=2).seq))
-    edge = EdgeService(edge_t, sc, 2, FLEET)
-    edge._inline = True
-    edge._on_tick(protocol.tick_key(FLEET), protocol.TickBundle(tuple(_tick(sc, s, False) for s in range(3))).encode())
+    edge, cloud_side, seen = _edge_and_cloud_side(100, 2)
+    _fly(edge, 3)
     seen.clear()
     cloud_side.declare_token(protocol.cloud_alive_key(FLEET))  # first appearance: nothing to resume
     assert seen == []

@@ -115,19 +115,14 @@ def test_a_garbage_request_is_answered_and_the_zygote_serves_on(zygote, tmp_path
     assert zygote.fork("after", PROBE, ["exit", "0"], tmp_path / "after.log").wait(timeout=10) == 0
 
 
-def test_a_zygote_that_cannot_preload_is_reported(tmp_path):
-    z = Zygote.start(tmp_path, tmp_path / "zygote.log", child_env(), preload=("no_such_module_for_the_zygote",))
+@pytest.mark.parametrize(("preload", "why"), [
+    ("no_such_module_for_the_zygote", "no_such_module_for_the_zygote"),  # its import fails: the log's tail
+    ("tests.zygote_thread_probe", "not single-threaded"),  # it starts a thread: forking would be unsafe
+])
+def test_a_zygote_that_cannot_serve_says_why(tmp_path, preload, why):
+    z = Zygote.start(tmp_path, tmp_path / "zygote.log", child_env(), preload=(preload,))
     try:
-        with pytest.raises(ZygoteError, match="no_such_module_for_the_zygote"):
-            z.fork("x", PROBE, ["exit", "0"], tmp_path / "x.log")
-    finally:
-        z.close()
-
-
-def test_a_zygote_with_threads_refuses_to_fork(tmp_path):
-    z = Zygote.start(tmp_path, tmp_path / "zygote.log", child_env(), preload=("tests.zygote_thread_probe",))
-    try:
-        with pytest.raises(ZygoteError, match="not single-threaded"):
+        with pytest.raises(ZygoteError, match=why):
             z.fork("x", PROBE, ["exit", "0"], tmp_path / "x.log")
     finally:
         z.close()
