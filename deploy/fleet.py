@@ -54,7 +54,7 @@ from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario, dumps
 from common.transport import ZenohTransport, free_loopback_port
 from deploy.sim import LinkCounters, SimResult
-from deploy.zygote import ForkedProcess, Zygote, ZygoteError, fork_safe_env
+from deploy.zygote import ForkedProcess, Zygote, ZygoteError
 
 log = logging.getLogger("neurotwin.fleet")
 
@@ -96,19 +96,15 @@ class ManagedProcess:
         return "\n".join(text[-lines:])
 
 
-# Every process the launcher starts gets its own process group (the launcher signals it with
-# killpg; a Ctrl-C in the terminal reaches only the launcher, which stops them all) but stays in the
-# launcher's session. A session of its own (setsid), as before, also put each process in its own
-# scheduler autogroup (Linux's CONFIG_SCHED_AUTOGROUP, on here): 9-17 groups taking turns on 2 CPUs
-# cost flock6 stepping 0.48 s (6 of 6 interleaved pairs; deploy15 0.30 s, 4 of 4) and 0.65 s of CPU.
-
-
 def child_env() -> dict[str, str]:
     """The environment of every process the launcher starts (the user's own settings win): one
-    worker thread per Zenoh runtime (`ZENOH_RUNTIME`), numpy's BLAS on one thread (`deploy.zygote`)."""
+    worker thread per Zenoh runtime (`ZENOH_RUNTIME`); numpy's BLAS on one thread, so the zygote
+    is single-threaded and may fork (`deploy.zygote`; the services' small matrices never gain from
+    BLAS threads)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
-    return fork_safe_env(env)
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    return env
 
 
 def _die_with_parent() -> None:
@@ -137,6 +133,11 @@ class ProcessGroup:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
         popen = self._fork(name, argv, log_path)
+        # every process gets its own process group (the launcher signals it with killpg; a Ctrl-C in
+        # the terminal reaches only the launcher, which stops them all) in the launcher's session. A
+        # session of its own (setsid), as before, was also a scheduler autogroup each (Linux's
+        # CONFIG_SCHED_AUTOGROUP, on here): 9-17 groups taking turns on 2 CPUs cost flock6 stepping
+        # 0.48 s (6 of 6 interleaved pairs; deploy15 0.30 s, 4 of 4) and 0.65 s of CPU
         if popen is None:
             with open(log_path, "ab") as log:  # append: a restarted process keeps its predecessor's log
                 popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,

@@ -121,7 +121,7 @@ def _become(request: dict, zygote: int, wake_r: int, wake_w: int) -> int:
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
     os.close(wake_r)
     os.close(wake_w)
-    os.setpgid(0, 0)  # its own process group (killpg), in the launcher's session (why: above deploy.fleet.child_env)
+    os.setpgid(0, 0)  # its own process group (killpg), in the launcher's session: see deploy.fleet.ProcessGroup.start
     libc = ctypes.CDLL(None, use_errno=True)
     libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
     if os.getppid() != zygote:  # the zygote died between the fork and the prctl
@@ -321,14 +321,6 @@ class Zygote:
             self._popen.kill()
             self._popen.wait(5)
         self._reader.join(timeout)
-
-
-def fork_safe_env(env: dict[str, str]) -> dict[str, str]:
-    """``env`` with numpy's BLAS kept to one thread (the user's own setting wins): a zygote must stay
-    single-threaded to fork, and the services' small matrices never gain from BLAS threads."""
-    env = dict(env)
-    env.setdefault("OPENBLAS_NUM_THREADS", "1")
-    return env
 
 
 if __name__ == "__main__":
