@@ -33,7 +33,7 @@ import numpy as np
 from cloud_service.core import CloudCore
 from common import auth, harness, protocol
 from common.clock import is_fixed_send_step
-from common.protocol import Reference, StateBatch
+from common.protocol import StateBatch
 from common.scenario import Scenario, dumps
 from common.shell import ServiceShell
 from common.transport import Transport
@@ -130,6 +130,12 @@ class CloudService(ServiceShell):
         ``_cond`` held)."""
         return tick.stop or tick.seq <= self._last_tick or all(self._have(u, s) for u, s in tick.need_states.items())
 
+    def _reference(self, uav: int, step: int, seq: int, u: np.ndarray) -> bytes:
+        """The encoded reference (signed when there is a fleet key)."""
+        if self.fleet_key is not None:
+            return auth.signed_reference(uav, step, seq, u, self.sender, self.fleet_key)
+        return protocol.encode_reference(uav, step, seq, u, self.sender)
+
     def _put(self, key: str, payload: bytes) -> None:
         self._out.append((key, payload))
         self.t.put(key, payload)
@@ -209,10 +215,7 @@ class CloudService(ServiceShell):
                     log.error("tick %d: a reference at step %d inside a fixed-schedule batch; not sent", tick.seq, k)
                     sent[j, i] = False
                     continue
-                ref = Reference(uav=int(i) + 1, step=k, seq=core.take_ref_seq(int(i)), u=cs.u[i], sender=self.sender)
-                if self.fleet_key is not None:
-                    ref = auth.sign(ref, self.fleet_key)
-                payload = ref.encode()
+                payload = self._reference(int(i) + 1, k, core.take_ref_seq(int(i)), cs.u[i])
                 ref_bytes[j, i] = len(payload)
                 outgoing.append((protocol.ref_key(self.fleet, int(i) + 1), payload))
                 ref_steps.setdefault(int(i) + 1, []).append(k)
@@ -294,10 +297,7 @@ class CloudService(ServiceShell):
             cs = core.step(k)
             ref_bytes = np.zeros((1, sc.n_uavs), dtype=np.int32)
             for i in np.flatnonzero(cs.send):
-                ref = Reference(uav=int(i) + 1, step=k, seq=core.take_ref_seq(int(i)), u=cs.u[i], sender=self.sender)
-                if self.fleet_key is not None:
-                    ref = auth.sign(ref, self.fleet_key)
-                payload = ref.encode()
+                payload = self._reference(int(i) + 1, k, core.take_ref_seq(int(i)), cs.u[i])
                 ref_bytes[0, i] = len(payload)
                 self._put(protocol.ref_key(self.fleet, int(i) + 1), payload)
             self._record.append((k, k, 1, cs.u[None], cs.targets[None], np.stack([p_before, core.twin.p]),

@@ -29,8 +29,9 @@ import secrets
 import stat
 import threading
 from pathlib import Path
+from typing import Any
 
-from common.protocol import Reference
+from common.protocol import Reference, _pack, reference_map
 
 KEY_BYTES = 32
 MIN_KEY_BYTES = 16
@@ -109,6 +110,16 @@ def sign(ref: Reference, key: bytes) -> Reference:
     """``ref`` with its ``mac`` set (a new frozen `Reference`; fields already validated)."""
     # shares the validated read-only arrays; no re-validation (a MAC_BYTES bytes mac is valid)
     return type(ref)._from_checked({**ref.__dict__, "mac": mac_of(ref, key)})
+
+
+def signed_reference(uav: Any, step: Any, seq: Any, u: Any, sender: Any, key: bytes) -> bytes:
+    """``sign(Reference(uav=..., step=..., seq=..., u=..., sender=...), key).encode()``: the same
+    bytes, without the message objects when `protocol.reference_map` allows (the cloud's hot path)."""
+    m = reference_map(uav, step, seq, u, sender)
+    if m is None:
+        return sign(Reference(uav=uav, step=step, seq=seq, u=u, sender=sender), key).encode()
+    m["mac"] = hmac.new(key, DOMAIN + _pack(m), hashlib.sha256).digest()[:MAC_BYTES]
+    return _pack(m)
 
 
 def verify(ref: Reference, key: bytes) -> bool:

@@ -492,6 +492,29 @@ class Reference(_Message):
         return _pack(m)
 
 
+def reference_map(uav: Any, step: Any, seq: Any, u: Any, sender: Any) -> dict[str, Any] | None:
+    """The wire map of ``Reference(uav=uav, step=step, seq=seq, u=u, sender=sender)`` (no twin, no
+    mac) when the fields need neither conversion nor the precise checks: plain in-range ints, a small
+    finite ``<f8`` ``u`` of shape (3,) (the bound of `_floats`'s fast path), a valid sender. Else
+    None: then build the `Reference`, which converts, validates and raises as ever. The sender's hot
+    path (the cloud builds one per UAV per send step, and the edges wait on them); the same bytes."""
+    if not (type(uav) is int and 1 <= uav <= MAX_UAV and type(step) is int and step >= 0
+            and type(seq) is int and seq >= 0 and type(sender) is str and 1 <= len(sender) <= MAX_STR
+            and type(u) is np.ndarray and u.dtype == _F8 and u.shape == (3,)
+            and sum(map(abs, u.tolist())) <= MAX_ABS / 2):  # NaN and inf fail this too
+        return None
+    return {"v": SCHEMA_VERSION, "k": "ref", "uav": uav, "step": step, "seq": seq, "u": u.tobytes(), "sender": sender}
+
+
+def encode_reference(uav: Any, step: Any, seq: Any, u: Any, sender: Any = "cloud") -> bytes:
+    """``Reference(uav=..., step=..., seq=..., u=..., sender=...).encode()``, without the object
+    when `reference_map` allows."""
+    m = reference_map(uav, step, seq, u, sender)
+    if m is None:
+        return Reference(uav=uav, step=step, seq=seq, u=u, sender=sender).encode()
+    return _pack(m)
+
+
 def decode_reference(payload: bytes, uav: int | None = None) -> Reference:
     """Decode a `Reference`; if ``uav`` is given, the message must be for that UAV."""
     m = _unpack(payload, "ref", ("uav", "step", "seq", "u", "sender"), ("twin", "mac"))

@@ -267,3 +267,54 @@ def test_sign_keeps_the_reference_and_adds_a_valid_mac() -> None:
     assert signed.u is ref.u and signed.unsigned_bytes() == ref.encode()
     assert auth.verify(P.decode_reference(signed.encode()), key)
     assert P.decode_reference(signed.encode()) == signed
+
+
+# --------------------------------------------------------------------------- outgoing references
+
+KEY = bytes(range(32))
+
+
+def _slow_ref(uav, step, seq, u, sender, key):
+    ref = Reference(uav=uav, step=step, seq=seq, u=u, sender=sender)
+    return (auth.sign(ref, key) if key is not None else ref).encode()
+
+
+def _fast_ref(uav, step, seq, u, sender, key):
+    if key is not None:
+        return auth.signed_reference(uav, step, seq, u, sender, key)
+    return P.encode_reference(uav, step, seq, u, sender)
+
+
+@settings(max_examples=200, deadline=None)
+@given(uav=st.integers(1, P.MAX_UAV), step=st.integers(0, 2**40), seq=st.integers(0, 2**40),
+       u=st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3), sender=st.text(min_size=1, max_size=8),
+       signed=st.booleans())
+def test_outgoing_references_have_the_bytes_of_the_message_objects(uav, step, seq, u, sender, signed) -> None:
+    key = KEY if signed else None
+    a = np.array(u)
+    assert _fast_ref(uav, step, seq, a, sender, key) == _slow_ref(uav, step, seq, a, sender, key)
+    decoded = P.decode_reference(_fast_ref(uav, step, seq, a, sender, key), uav=uav)
+    assert decoded.seq == seq and np.array_equal(decoded.u, a)
+    assert not signed or auth.verify(decoded, KEY)
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_outgoing_references_take_the_checked_way_for_anything_else(signed: bool) -> None:
+    key = KEY if signed else None
+    ok = np.array([0.1, -0.2, 0.3])
+    same = [  # converted by the validated way, to the same bytes
+        dict(uav=np.int64(3)), dict(step=np.int32(9)), dict(u=[0.1, -0.2, 0.3]), dict(u=ok.astype(np.float32)),
+        dict(u=np.array([7e5, -7e5, 1.0])),  # over the fast bound, within MAX_ABS: checked precisely
+    ]
+    for change in same:
+        args = {**dict(uav=3, step=9, seq=4, u=ok, sender="cloud"), **change}
+        assert _fast_ref(key=key, **args) == _slow_ref(key=key, **args), change
+    for change, field in ((dict(u=np.array([np.nan, 0, 0])), "u"), (dict(u=np.array([np.inf, 0, 0])), "u"),
+                          (dict(u=np.zeros(4)), "u"), (dict(uav=0), "uav"), (dict(uav=True), "uav"),
+                          (dict(seq=-1), "seq"), (dict(sender=""), "sender")):
+        args = {**dict(uav=3, step=9, seq=4, u=ok, sender="cloud"), **change}
+        with pytest.raises(ProtocolError) as fast:
+            _fast_ref(key=key, **args)
+        with pytest.raises(ProtocolError) as slow:
+            _slow_ref(key=key, **args)
+        assert fast.value.field == slow.value.field == field and str(fast.value) == str(slow.value)
