@@ -233,6 +233,21 @@ def zenoh_client_config(
     return config
 
 
+def zenoh_peer_config(connect: Iterable[str], listen: Iterable[str] = ("tcp/127.0.0.1:0",), *,
+                      lease_ms: int | None = None) -> Any:
+    """A peer-mode `zenoh.Config` for a service on the router's host: it connects to the routers
+    ``connect`` (discovery, and everyone who is not a peer), listens on ``listen`` (loopback, a free
+    port) and opens direct links to the other peers it learns of from the router's gossip, so the
+    control link between peers skips the router. Otherwise as `zenoh_client_config` (reconnects,
+    lease, no multicast). A direct link is not seen by the router's access control, nor cut by a
+    router fault."""
+    config = zenoh_client_config(connect, lease_ms=lease_ms)
+    _insert(config, "mode", "peer")
+    _insert(config, "listen/endpoints", list(listen))
+    _insert(config, "scouting/gossip/enabled", True)
+    return config
+
+
 def zenoh_router_config(
     listen: Iterable[str],
     *,

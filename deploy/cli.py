@@ -207,6 +207,10 @@ def fleet_up(
     fork: Annotated[bool, typer.Option("--fork/--no-fork", help="Fork the cloud and edge processes from one "
                                        "preloaded interpreter (start-up ~2x faster), or start each as a fresh "
                                        "interpreter.")] = True,
+    direct_links: Annotated[bool, typer.Option("--direct-links", help="Link the cloud and edges straight to each "
+                                               "other as Zenoh peers on loopback (stepping ~10 % faster); the router "
+                                               "then only introduces them, and a router fault no longer cuts the "
+                                               "control link. Embedded router only.")] = False,
 ) -> None:
     """Start a router (unless --connect), the cloud and one edge process per UAV, and fly the scenario.
 
@@ -222,11 +226,13 @@ def fleet_up(
         protocol_fleet_ok(fleet)
     except ValueError as exc:
         fail(str(exc))
+    if direct_links and connect:
+        fail("--direct-links needs the embedded router (its peers listen on loopback): drop --connect")
     run_dir = new_run_dir(out, sc, "fleet")
     t0 = time.perf_counter()
     try:
         options = {"connect": connect, "fleet": fleet, "log_level": log_level, "realtime": realtime, "speed": speed,
-                   "agents_per_process": agents_per_process, "fork_services": fork}
+                   "agents_per_process": agents_per_process, "fork_services": fork, "direct_links": direct_links}
         if quiet:
             result = run_fleet(sc, run_dir, **options)
         else:

@@ -408,12 +408,15 @@ def run_fleet(
     speed: float = 1.0,
     agents_per_process: int = 1,
     fork_services: bool = True,
+    direct_links: bool = False,
 ) -> SimResult:
     """Launch and run the whole fleet; returns the same result type as `deploy.sim.run_sim`.
 
     ``fork_services``: fork the cloud and edge processes from one preloaded interpreter
     (`deploy.zygote`: the same processes, each its own, without ~0.25 s of imports each); False
-    starts every one as a fresh interpreter.
+    starts every one as a fresh interpreter. ``direct_links`` (embedded router only): the cloud and
+    edges are Zenoh peers on loopback, linked straight to each other (`zenoh_peer_config`): the
+    control link skips the router, so a router fault no longer cuts it.
 
     ``process_faults`` (`chaos.experiment.ProcessFault`: ``kill`` = SIGKILL, ``pause`` = SIGSTOP,
     ``resume`` = SIGCONT, ``restart`` = kill if running and start again) are applied as the run
@@ -436,6 +439,8 @@ def run_fleet(
     ids = scenario.uav_ids
     if agents_per_process < 1:
         raise FleetError(f"--agents-per-process must be >= 1 (got {agents_per_process})")
+    if direct_links and connect is not None:
+        raise FleetError("--direct-links needs the embedded router (its peers listen on loopback), not --connect")
     applied: list[dict] = []
     try:
         if fork_services:  # first: its preload runs while the router starts
@@ -458,6 +463,8 @@ def run_fleet(
         common_args += ["--chaos-plan", str(chaos_plan)]
         if realtime:
             common_args += ["--realtime"]
+        if direct_links:
+            common_args += ["--direct-links"]
         argv["cloud"] = python_argv("deploy.process", "cloud", *common_args)
         procs.start("cloud", argv["cloud"])
         for group in edge_groups(ids, agents_per_process):

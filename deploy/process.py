@@ -21,7 +21,7 @@ from pathlib import Path
 
 from common import protocol
 from common.scenario import Scenario, ScenarioError, load_builtin, load_file, loads
-from common.transport import Transport, ZenohTransport, zenoh_client_config
+from common.transport import Transport, ZenohTransport, zenoh_client_config, zenoh_peer_config
 
 log = logging.getLogger("neurotwin")
 
@@ -50,12 +50,18 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
-def open_transport(connect: list[str], lease_ms: int | None = None, zenoh_config: str | None = None) -> Transport:
+def open_transport(connect: list[str], lease_ms: int | None = None, zenoh_config: str | None = None,
+                   direct_links: bool = False) -> Transport:
     """The plain Zenoh client transport (the chaos layer wraps this when asked).
 
     ``zenoh_config``: a client json5 file (credentials, TLS; see deploy/zenoh/) to start from;
-    ``connect`` (if not empty) replaces its endpoints.
+    ``connect`` (if not empty) replaces its endpoints. ``direct_links``: a peer on loopback that
+    links directly to the other services (`common.transport.zenoh_peer_config`; one host only).
     """
+    if direct_links:
+        if zenoh_config:
+            raise ValueError("--direct-links cannot be combined with --zenoh-config (a peer listens on loopback)")
+        return ZenohTransport(zenoh_peer_config(connect, lease_ms=lease_ms))
     if zenoh_config:
         return ZenohTransport(zenoh_client_config(connect, lease_ms=lease_ms, config_file=zenoh_config))
     return ZenohTransport.connect(connect, lease_ms=lease_ms)
@@ -111,12 +117,12 @@ def with_chaos(transport: Transport, chaos_plan: str | None, role: str, fleet: s
 
 def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", stop: threading.Event | None = None,
                 lease_ms: int | None = None, fleet_key: bytes | None = None, zenoh_config: str | None = None,
-                chaos_plan: str | None = None, realtime: bool = False) -> int:
+                chaos_plan: str | None = None, realtime: bool = False, direct_links: bool = False) -> int:
     from cloud_service.service import CloudService
 
     stop = stop or _stop_on_signals()
-    transport = with_chaos(open_transport(connect, lease_ms, zenoh_config), chaos_plan, "cloud", fleet, scenario.dt,
-                           realtime)
+    transport = with_chaos(open_transport(connect, lease_ms, zenoh_config, direct_links), chaos_plan, "cloud", fleet,
+                           scenario.dt, realtime)
     try:
         service = CloudService(transport, scenario, fleet, fleet_key=fleet_key)
         log.info("cloud up: fleet %s, scenario %s, %d UAVs", fleet, scenario.name, scenario.n_uavs)
@@ -149,13 +155,13 @@ def parse_uavs(spec: str) -> list[int]:
 def serve_edge(uav: int | list[int], connect: list[str], fleet: str = "default", scenario: Scenario | None = None,
                stop: threading.Event | None = None, lease_ms: int | None = None, fleet_key: bytes | None = None,
                zenoh_config: str | None = None, checkpoint_dir: str | None = None, chaos_plan: str | None = None,
-               realtime: bool = False) -> int:
+               realtime: bool = False, direct_links: bool = False) -> int:
     """Run one edge agent, or several in one host process (one session, one thread per agent)."""
     from edge_agent.service import EdgeService
 
     uavs = [uav] if isinstance(uav, int) else list(uav)
     stop = stop or _stop_on_signals()
-    plain = open_transport(connect, lease_ms, zenoh_config)
+    plain = open_transport(connect, lease_ms, zenoh_config, direct_links)
     services: list[EdgeService] = []
     try:
         scenario = scenario or fetch_scenario(plain, fleet)
@@ -203,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint-dir", default=None,
                         help="edge: folder of checkpoints edge<id>.npz (resumed from if they exist)")
     parser.add_argument("--chaos-plan", default=None, help="chaos plan TOML: wrap the transport in the chaos layer")
+    parser.add_argument("--direct-links", action="store_true",
+                        help="a Zenoh peer on loopback, linked straight to the other services (one host only)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format=f"%(asctime)s {args.role}{args.uav or ''} %(levelname)s %(message)s")
@@ -216,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
             if scenario is None:
                 raise ScenarioError("the cloud needs --scenario or --scenario-file")
             return serve_cloud(scenario, args.connect, args.fleet, lease_ms=args.lease_ms, fleet_key=key,
-                               zenoh_config=args.zenoh_config, chaos_plan=args.chaos_plan, realtime=args.realtime)
+                               zenoh_config=args.zenoh_config, chaos_plan=args.chaos_plan, realtime=args.realtime,
+                               direct_links=args.direct_links)
         if args.uav is None:
             raise ScenarioError("an edge needs --uav ID (or a range, 1-50)")
         uavs = parse_uavs(args.uav)
@@ -224,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ScenarioError(f"--uav {args.uav}: scenario {scenario.name} has UAVs 1..{scenario.n_uavs}")
         return serve_edge(uavs, args.connect, args.fleet, scenario, lease_ms=args.lease_ms, fleet_key=key,
                           zenoh_config=args.zenoh_config, checkpoint_dir=args.checkpoint_dir,
-                          chaos_plan=args.chaos_plan, realtime=args.realtime)
+                          chaos_plan=args.chaos_plan, realtime=args.realtime, direct_links=args.direct_links)
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

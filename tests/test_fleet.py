@@ -139,3 +139,56 @@ def test_event_schedule_fleet_matches_sim(tmp_path):
     assert np.array_equal(fleet.record.spikes, sim.record.spikes)
     np.testing.assert_allclose(fleet.record.edge_p, sim.record.edge_p, rtol=0, atol=1e-12)
     assert np.array_equal(fleet.counters.ref_bytes, sim.counters.ref_bytes)
+
+
+def _established_tcp(pid: int) -> int:
+    """Established TCP connections of process ``pid`` (its socket inodes in /proc/<pid>/net/tcp)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    count = 0
+    for table in ("tcp", "tcp6"):
+        with open(f"/proc/{pid}/net/{table}") as f:
+            for row in list(f)[1:]:
+                cols = row.split()
+                count += cols[3] == "01" and cols[9] in inodes  # 01: ESTABLISHED
+    return count
+
+
+def test_direct_links_give_the_same_run_over_links_that_skip_the_router(short_flock, fleet_and_sim, tmp_path):
+    _, _, sim = fleet_and_sim
+    links: dict[str, int] = {}
+    pids: dict[str, int] = {}
+    import deploy.fleet as fleet_mod
+
+    original = fleet_mod.ProcessGroup.start
+
+    def start(self, name, argv):
+        proc = original(self, name, argv)
+        pids[name] = proc.popen.pid
+        return proc
+
+    def count(done, recorder):
+        if done >= 60 and not links:
+            links.update({name: _established_tcp(pids[name]) for name in ("edge1", "cloud")})
+
+    fleet_mod.ProcessGroup.start = start
+    try:
+        direct = run_fleet(short_flock, tmp_path, on_batch=count, direct_links=True)
+    finally:
+        fleet_mod.ProcessGroup.start = original
+    assert np.array_equal(direct.record.spikes, sim.record.spikes)
+    np.testing.assert_allclose(direct.record.edge_p, sim.record.edge_p, rtol=0, atol=1e-12)
+    assert not processes_mentioning(str(tmp_path))
+    # a client has one connection (to the router); a peer also has its links to the other peers
+    assert links["edge1"] >= 2 and links["cloud"] >= 2, links
+
+
+def test_direct_links_need_the_embedded_router(short_flock, tmp_path):
+    with pytest.raises(FleetError, match="embedded router"):
+        run_fleet(short_flock, tmp_path, connect="tcp/127.0.0.1:9", direct_links=True)
