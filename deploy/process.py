@@ -52,7 +52,7 @@ def _stop_on_signals() -> threading.Event:
 
 def open_transport(connect: list[str], lease_ms: int | None = None, zenoh_config: str | None = None,
                    direct_links: bool = False) -> Transport:
-    """The plain Zenoh client transport (the chaos layer wraps this when asked).
+    """The plain Zenoh transport, a client (a peer with ``direct_links``); the chaos layer wraps it when asked.
 
     ``zenoh_config``: a client json5 file (credentials, TLS; see deploy/zenoh/) to start from;
     ``connect`` (if not empty) replaces its endpoints. ``direct_links``: a peer on loopback that
