@@ -30,7 +30,6 @@ name and exit status.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import logging
 import os
 import shutil
@@ -54,7 +53,7 @@ from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario, dumps
 from common.transport import ZenohTransport, free_loopback_port
 from deploy.sim import LinkCounters, SimResult
-from deploy.zygote import ForkedProcess, Zygote, ZygoteError
+from deploy.zygote import ForkedProcess, Zygote, ZygoteError, die_with_parent
 
 log = logging.getLogger("neurotwin.fleet")
 
@@ -107,16 +106,6 @@ def child_env() -> dict[str, str]:
     return env
 
 
-def _die_with_parent() -> None:
-    """In the child, before exec: ask Linux to SIGKILL it if the launcher dies (even by SIGKILL),
-    so a killed launcher never leaves a fleet behind."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: the launcher's own cleanup still runs
-        pass
-
-
 @dataclass
 class ProcessGroup:
     """The OS processes one launcher started; `stop_all` leaves none behind."""
@@ -127,7 +116,7 @@ class ProcessGroup:
 
     def start_zygote(self, run_dir: Path) -> None:
         """Start a zygote (`deploy.zygote`) to fork the services from; its preload runs meanwhile."""
-        self.zygote = Zygote.start(run_dir, self.log_dir / "zygote.log", child_env(), preexec_fn=_die_with_parent)
+        self.zygote = Zygote.start(run_dir, self.log_dir / "zygote.log", child_env(), preexec_fn=die_with_parent)
 
     def start(self, name: str, argv: list[str]) -> ManagedProcess:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -141,7 +130,7 @@ class ProcessGroup:
         if popen is None:
             with open(log_path, "ab") as log:  # append: a restarted process keeps its predecessor's log
                 popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                         env=child_env(), process_group=0, preexec_fn=_die_with_parent)
+                                         env=child_env(), process_group=0, preexec_fn=die_with_parent)
         proc = ManagedProcess(name, popen, log_path)
         self.procs.append(proc)
         return proc

@@ -39,13 +39,18 @@ import traceback
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-log = logging.getLogger("neurotwin.zygote")
-
 # what the services import (deploy.process imports the rest lazily); scipy is the cloud's (CVT, assignment)
 PRELOAD = ("numpy", "msgpack", "zenoh", "deploy.process", "edge_agent.service", "cloud_service.service",
            "chaos.link", "scipy.optimize", "scipy.spatial")
 READY_TIMEOUT_S = 30.0
 _PR_SET_PDEATHSIG, _PR_SET_NAME = 1, 15
+
+
+def die_with_parent() -> None:
+    """Ask Linux to SIGKILL this process when its parent dies (even by SIGKILL): a killed launcher
+    (or zygote) never leaves a fleet behind. A Popen ``preexec_fn``, and a forked service's first step."""
+    with contextlib.suppress(OSError, AttributeError):  # not Linux: the launcher's own cleanup still runs
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
 # --------------------------------------------------------------------------- the zygote process
@@ -122,11 +127,10 @@ def _become(request: dict, zygote: int, wake_r: int, wake_w: int) -> int:
     os.close(wake_r)
     os.close(wake_w)
     os.setpgid(0, 0)  # its own process group (killpg), in the launcher's session: see deploy.fleet.ProcessGroup.start
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    die_with_parent()
     if os.getppid() != zygote:  # the zygote died between the fork and the prctl
         return 1
-    libc.prctl(_PR_SET_NAME, str(request["name"]).encode()[:15])
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_NAME, str(request["name"]).encode()[:15])
     fd = os.open(str(request["log"]), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
