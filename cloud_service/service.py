@@ -7,9 +7,11 @@ counted and logged, never raised inside a callback.
 
 Lockstep, per tick ``(seq, step0, n, need_states)``: wait until it holds the edge telemetry the
 tick names (an edge that is gone is not waited for), re-anchor the twins to it (twin sync), step
-the batch, publish the references and the manifests (`_publish_manifests`: under a fixed schedule
-right after step0, the only step with references, so the edges step while the cloud computes
-the rest of the batch). The per-step cloud
+the batch, publish the references and the edges' manifests (`_publish_edge_manifests`: under a
+fixed schedule right after step0, the only step with references, so the edges step while the
+cloud computes the rest of the batch), then the whole manifest and the clock's progress
+(`_publish_whole_manifest`, at the end of the batch: nobody on the critical path waits for
+them). The per-step cloud
 record (for the recorder) goes out in chunks of ``RECORD_CHUNK_STEPS`` steps and at the stop tick.
 
 Membership comes with the tick (the clock's liveliness view, so it changes at the same step in
@@ -224,28 +226,34 @@ class CloudService(ServiceShell):
             for key, payload in outgoing:
                 self._put(key, payload)
             if j == (0 if early else n - 1):
-                self._publish_manifests(tick, members, ref_steps, early)
+                self._publish_edge_manifests(tick, members, ref_steps, early)
+        # the whole manifest (and the clock's progress) only now: no edge waits for it, so it stays
+        # off the critical path (the references -> edges) of a fixed-schedule batch
+        self._publish_whole_manifest(tick, ref_steps)
         self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent, ref_bytes))
         if sum(r[2] for r in self._record) >= self._chunk_steps:
             self.flush_record()
 
-    def _publish_manifests(self, tick: protocol.Tick, members: set[int], ref_steps: dict[int, list[int]],
-                           early: bool) -> None:
+    def _publish_edge_manifests(self, tick: protocol.Tick, members: set[int], ref_steps: dict[int, list[int]],
+                                early: bool) -> None:
         """Tell every edge of the tick which of its steps carry a reference.
 
         A fixed schedule (``early``) sends every controlled UAV exactly one reference, at step0:
         that reference settles the edge's wait, so only the UAVs without one get their manifest
-        (``sim/edge/<id>/batch``); an event schedule sends every member its manifest. The whole
-        manifest also goes on ``sim/cloud/batch``: it marks the end of the cloud's batch for its
-        chaos link (delayed messages are released on the sender's progress) and for observers; that
-        of the first tick of every tick bundle, and of a tick with none pending after it, also goes
-        on ``sim/cloud/progress`` for the clock (which needs no more)."""
+        (``sim/edge/<id>/batch``); an event schedule sends every member its manifest."""
         for uav in sorted(members):
             if early and uav in ref_steps:
                 continue
             mine = {uav: ref_steps[uav]} if uav in ref_steps else {}
             self._put(harness.edge_manifest_key(self.fleet, uav),
                       harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=tick.n, ref_steps=mine).encode())
+
+    def _publish_whole_manifest(self, tick: protocol.Tick, ref_steps: dict[int, list[int]]) -> None:
+        """The whole manifest of the tick on ``sim/cloud/batch``, once the cloud's batch is done: it
+        marks the end of the batch for the cloud's chaos link (delayed messages are released on
+        the sender's progress) and for observers; that of the first tick of every tick bundle, and
+        of a tick with none pending after it, also goes on ``sim/cloud/progress`` for the clock
+        (which needs no more)."""
         whole = harness.CloudManifest(tick_seq=tick.seq, step0=tick.step0, n=tick.n, ref_steps=ref_steps).encode()
         self._put(harness.manifest_key(self.fleet), whole)
         # the clock's progress report: at the first tick of every bundle, and whenever no tick is

@@ -17,6 +17,7 @@ the background thread alone nothing measurable; what helped was checkpointing le
 from __future__ import annotations
 
 import logging
+import mmap
 import threading
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,7 @@ from common.files import write_atomic
 from edge_agent.agent import EdgeCore
 
 _PREFIX = "snn."
+_PLANT_BYTES = 6 * 8  # the plant file: p and v, little-endian float64
 
 
 log = logging.getLogger("neurotwin.edge")
@@ -106,22 +108,27 @@ class PlantFile:
     It stands for the physical UAV, which outlives its flight computer: a restarted edge resumes
     the SNN from the last checkpoint but the plant from where the UAV physically is. An in-place
     write of 6 floats to a mapped page costs about a microsecond (a file rewrite per batch cost
-    ~180 us); a process crash cannot tear it (the page is in the kernel's cache)."""
+    ~180 us); a process crash cannot tear it (the page is in the kernel's cache). The mapping is
+    viewed as a plain ndarray (`np.memmap`'s subclass costs Python calls on every slice)."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self._map: np.memmap | None = None
+        self._map: mmap.mmap | None = None
+        self._state: np.ndarray | None = None  # (6,) <f8 view of the mapping: p then v
 
     def save(self, core: EdgeCore) -> None:
-        if self._map is None:
-            mode = "r+" if self.path.exists() and self.path.stat().st_size == 6 * 8 else "w+"
-            self._map = np.memmap(self.path, dtype="<f8", mode=mode, shape=(6,))
-        self._map[:3] = core.p
-        self._map[3:] = core.v
+        state = self._state
+        if state is None:
+            with open(self.path, "r+b" if self.path.exists() else "w+b") as fh:
+                fh.truncate(_PLANT_BYTES)
+                self._map = mmap.mmap(fh.fileno(), _PLANT_BYTES)
+            state = self._state = np.ndarray((6,), "<f8", self._map)
+        state[:3] = core.p
+        state[3:] = core.v
 
     def load(self, core: EdgeCore) -> bool:
         """Restore the plant position, hovering (v = 0); False if there is no plant file."""
-        if not self.path.exists() or self.path.stat().st_size != 6 * 8:
+        if not self.path.exists() or self.path.stat().st_size != _PLANT_BYTES:
             return False
         state = np.fromfile(self.path, dtype="<f8", count=6)
         if not np.all(np.isfinite(state)):

@@ -262,6 +262,13 @@ class EdgeService(ServiceShell):
 
     def _lockstep_refs(self, k: int) -> list[Reference]:
         """Lockstep: the reference for step ``k`` and any delayed ones released at ``k``."""
+        with self._cond:
+            if not self._fates:  # no chaos fate note (the common case): nothing delayed, nothing to wait for
+                on_time = self._refs.pop(k, None)
+                if self._refs:
+                    for old in [s for s in self._refs if s < k]:
+                        del self._refs[old]
+                return [] if on_time is None else [on_time]
         due = self._delayed_due(k)
         if due:  # a delayed reference is released at this step: wait for it to arrive
             self._wait(lambda: all(s in self._late or s in self._refused for s in due), WAIT_S,
@@ -302,7 +309,7 @@ class EdgeService(ServiceShell):
             # one atomic store (no lock): a callback reading it under _cond sees k or k - 1 either way
             self._step = k
             candidates = refs_for(k)
-            ref = max(candidates, key=lambda r: r.seq) if candidates else None
+            ref = (candidates[0] if len(candidates) == 1 else max(candidates, key=lambda r: r.seq)) if candidates else None
             u = None
             if ref is not None and ref.seq > self._last_ref_seq:
                 u = ref.u

@@ -8,7 +8,7 @@ import numpy as np
 
 from common.scenario import load_builtin
 from edge_agent.agent import EdgeCore
-from edge_agent.checkpoint import CheckpointWriter, load_checkpoint, snapshot
+from edge_agent.checkpoint import CheckpointWriter, PlantFile, load_checkpoint, snapshot
 
 
 def _flown(steps: int) -> EdgeCore:
@@ -53,3 +53,37 @@ def test_a_failed_write_is_logged_not_raised(tmp_path, caplog):
         writer.submit(snapshot(_flown(5), 5, 0))
         writer.close()
     assert writer.written == 0 and "not written" in caplog.text
+
+
+def test_the_plant_file_follows_every_save_and_restores_the_position_hovering(tmp_path):
+    path = tmp_path / "uav2.ckpt.plant"
+    core = _flown(20)
+    plant = PlantFile(path)
+    plant.save(core)
+    first = core.p.copy()
+    core.step(np.array([1.0, 0.0, 0.0]))
+    plant.save(core)  # in place, the same mapping
+    assert path.stat().st_size == 48
+    np.testing.assert_array_equal(np.fromfile(path, "<f8"), np.concatenate([core.p, core.v]))
+    fresh = EdgeCore(load_builtin("flock6"), 2, np.zeros(3))
+    fresh.v = np.ones(3)
+    assert PlantFile(path).load(fresh)
+    np.testing.assert_array_equal(fresh.p, core.p)
+    assert not np.array_equal(fresh.p, first)
+    np.testing.assert_array_equal(fresh.v, np.zeros(3))  # hovering
+
+
+def test_a_plant_file_of_the_wrong_size_or_not_finite_is_not_loaded_and_is_rewritten(tmp_path):
+    path = tmp_path / "uav2.ckpt.plant"
+    path.write_bytes(b"\x00" * 20)
+    fresh = EdgeCore(load_builtin("flock6"), 2, np.zeros(3))
+    assert not PlantFile(path).load(fresh)
+    np.full(6, np.nan).astype("<f8").tofile(path)
+    assert not PlantFile(path).load(fresh)
+    core = _flown(5)
+    PlantFile(path).save(core)  # an existing file is reused, at the right size
+    assert PlantFile(path).load(fresh)
+    np.testing.assert_array_equal(fresh.p, core.p)
+    path.write_bytes(b"\x01" * 100)
+    PlantFile(path).save(core)
+    assert path.stat().st_size == 48 and PlantFile(path).load(fresh)
