@@ -31,6 +31,7 @@ import socket
 import threading
 import weakref
 from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from common.protocol import key_intersects
@@ -40,6 +41,15 @@ log = logging.getLogger(__name__)
 Handler = Callable[[str, bytes], None]
 LivelinessHandler = Callable[[str, bool], None]
 QueryHandler = Callable[[str], "bytes | None"]
+
+# Zenoh 1.10 turns shared memory on by default ("lazy": a 16 MiB pool per process, used for
+# payloads >= 3 KB -- here the flight-log chunks and the cloud's record). Filling the fresh pool
+# costs a page fault and a page clear per 4 KiB in every process: measured on deploy15, an edge
+# took ~2,500 page faults in 1.5 s of stepping with it and ~250 without (its kernel time 29 % -> 13 %),
+# and the fleet stepped in 2.10 s instead of 2.67 s (mean of 4 interleaved pairs). Our payloads
+# are small and our hosts are separate machines in a real deployment, so it is off unless a
+# Zenoh config file given to us sets it.
+SHARED_MEMORY = False
 
 
 class TransportClosed(RuntimeError):
@@ -174,9 +184,18 @@ def _security(config: Any, *, user: str | None, password: str | None, credential
 
 
 def _base_config(config_file: str | None) -> Any:
+    """A `zenoh.Config` from ``config_file`` (json5) or Zenoh's defaults, with shared memory off
+    unless the file says otherwise (`SHARED_MEMORY`)."""
     import zenoh
 
-    return zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    if not config_file:
+        config = zenoh.Config()
+    else:
+        config = zenoh.Config.from_file(str(config_file))
+        if "shared_memory" in Path(config_file).read_text(encoding="utf-8"):
+            return config  # the file decides
+    _insert(config, "transport/shared_memory/enabled", SHARED_MEMORY)
+    return config
 
 
 def zenoh_client_config(
