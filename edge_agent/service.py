@@ -309,10 +309,7 @@ class EdgeService(ServiceShell):
             # one atomic store (no lock): a callback reading it under _cond sees k or k - 1 either way
             self._step = k
             candidates = refs_for(k)
-            if not candidates:
-                ref = None
-            else:
-                ref = candidates[0] if len(candidates) == 1 else max(candidates, key=lambda r: r.seq)
+            ref = max(candidates, key=lambda r: r.seq) if candidates else None
             u = None
             if ref is not None and ref.seq > self._last_ref_seq:
                 u = ref.u
