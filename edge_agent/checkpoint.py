@@ -113,16 +113,14 @@ class PlantFile:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self._map: mmap.mmap | None = None
-        self._state: np.ndarray | None = None  # (6,) <f8 view of the mapping: p then v
+        self._state: np.ndarray | None = None  # (6,) <f8 view of the mapping (it keeps the map open): p then v
 
     def save(self, core: EdgeCore) -> None:
         state = self._state
         if state is None:
             with open(self.path, "r+b" if self.path.exists() else "w+b") as fh:
                 fh.truncate(_PLANT_BYTES)
-                self._map = mmap.mmap(fh.fileno(), _PLANT_BYTES)
-            state = self._state = np.ndarray((6,), "<f8", self._map)
+                state = self._state = np.ndarray((6,), "<f8", mmap.mmap(fh.fileno(), _PLANT_BYTES))
         state[:3] = core.p
         state[3:] = core.v
 

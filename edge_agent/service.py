@@ -262,13 +262,6 @@ class EdgeService(ServiceShell):
 
     def _lockstep_refs(self, k: int) -> list[Reference]:
         """Lockstep: the reference for step ``k`` and any delayed ones released at ``k``."""
-        with self._cond:
-            if not self._fates:  # no chaos fate note (the common case): nothing delayed, nothing to wait for
-                on_time = self._refs.pop(k, None)
-                if self._refs:
-                    for old in [s for s in self._refs if s < k]:
-                        del self._refs[old]
-                return [] if on_time is None else [on_time]
         due = self._delayed_due(k)
         if due:  # a delayed reference is released at this step: wait for it to arrive
             self._wait(lambda: all(s in self._late or s in self._refused for s in due), WAIT_S,
