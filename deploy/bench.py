@@ -12,7 +12,10 @@ Rows (each with its goal or the anchor it is compared with):
 - fleet wall time (`deploy.fleet.run_fleet`: start-up, stepping, report writing), Zenoh overhead per
   lockstep step (fleet stepping minus sim stepping, per step), RSS of the edge processes; start-up
   and stepping against issue 3's targets for this 2-vCPU machine (`FLEET_GOALS`, one process per
-  UAV); ``--agents-per-process K`` hosts K agents in each edge process instead;
+  UAV); ``--agents-per-process K`` hosts K agents in each edge process instead. Each fleet runs
+  ``--repeat`` times (default 3; flock6 and deploy15 take turns, so a slow spell of the machine
+  falls on both): a row shows the median, the start-up and stepping rows also the range, and the
+  targets are judged on the median;
 - memory of one `EdgeCore` (tracemalloc).
 
 ``--quick`` skips the slow rows (1000 UAVs, N = 1000, the fleets); ``--fleet-only`` measures only
@@ -236,6 +239,22 @@ def fleet_run(scenario: Scenario, agents_per_process: int = 1) -> dict[str, floa
             "edge_pss_mb": (float(np.median(pss)) / 1024.0) if pss else math.nan}
 
 
+_SPREAD_KEYS = ("startup_s", "stepping_s")
+
+
+def fleet_summary(runs: list[dict[str, float]]) -> dict[str, float]:
+    """The median of every number over ``runs`` (`fleet_run` results), plus ``runs`` and the
+    min / max of start-up and stepping (``<key>_min``, ``<key>_max``)."""
+    if not runs:
+        raise ValueError("no fleet runs to summarise")
+    out: dict[str, float] = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    for k in _SPREAD_KEYS:
+        out[f"{k}_min"] = min(r[k] for r in runs)
+        out[f"{k}_max"] = max(r[k] for r in runs)
+    out["runs"] = len(runs)
+    return out
+
+
 def edge_core_memory(name: str = "flock6") -> float:
     """kB allocated (tracemalloc) by one EdgeCore and a few of its steps."""
     from edge_agent.agent import EdgeCore
@@ -266,13 +285,16 @@ class Row:
 
 
 def run(quick: bool = False, progress=None, agents_per_process: int = 1,
-        fleet_only: bool = False) -> tuple[list[Row], dict]:
+        fleet_only: bool = False, repeat: int = 3) -> tuple[list[Row], dict]:
     """Measure everything (``fleet_only``: the sims and the fleets); returns the table rows and
-    the raw numbers. ``agents_per_process``: edge agents hosted in each fleet edge process."""
+    the raw numbers. ``agents_per_process``: edge agents hosted in each fleet edge process;
+    ``repeat``: runs of each fleet (medians shown)."""
     if quick and fleet_only:
         raise ValueError("--quick skips the fleets and --fleet-only measures only them: choose one")
     if agents_per_process < 1:
         raise ValueError(f"--agents-per-process must be >= 1 (got {agents_per_process})")
+    if repeat < 1:
+        raise ValueError(f"--repeat must be >= 1 (got {repeat})")
     rows: list[Row] = []
     raw: dict = {}
 
@@ -295,12 +317,17 @@ def run(quick: bool = False, progress=None, agents_per_process: int = 1,
 
     # fleet
     if not quick:
-        for name in ("flock6", "deploy15"):
-            say(f"fleet {name} over Zenoh")
-            sc = load_builtin(name)
-            r = raw[f"fleet_{name}"] = fleet_run(sc, agents_per_process)
+        names = ("flock6", "deploy15")
+        runs: dict[str, list[dict[str, float]]] = {name: [] for name in names}
+        for i in range(repeat):
+            for name in names:  # in turns: a slow spell of the machine falls on both
+                say(f"fleet {name} over Zenoh" + (f" (run {i + 1} of {repeat})" if repeat > 1 else ""))
+                runs[name].append(fleet_run(load_builtin(name), agents_per_process))
+        for name in names:
+            r = raw[f"fleet_{name}"] = fleet_summary(runs[name])
             r["agents_per_process"] = agents_per_process
-            rows += fleet_rows(name, r, raw[f"sim_{name}"], sc.steps, agents_per_process)
+            raw[f"fleet_{name}_runs"] = runs[name]
+            rows += fleet_rows(name, r, raw[f"sim_{name}"], load_builtin(name).steps, agents_per_process)
     return rows, raw
 
 
@@ -357,7 +384,14 @@ def fleet_rows(name: str, fleet: dict[str, float], sim: dict[str, float], steps:
     hosting = "" if agents_per_process == 1 else f" ({agents_per_process} agents a process)"
     goals = FLEET_GOALS.get(name, {})
 
+    n_runs = int(fleet.get("runs", 1))
+    if n_runs > 1:
+        spread = {k: f" (median of {n_runs}: {fleet[k + '_min']:.2f}-{fleet[k + '_max']:.2f})" for k in _SPREAD_KEYS}
+    else:
+        spread = {}
+
     def judged(key: str, what: str) -> Row:
+        what = what + spread.get(key, "")
         goal = goals.get(key)
         if goal is None:
             return Row("fleet", f"{name} {what}{hosting}", fleet[key], "s")
@@ -399,7 +433,7 @@ def render(rows: list[Row], title: str = "neurotwin bench"):
 
 
 def main(quick: bool = False, json_path: Path | None = None, console=None, agents_per_process: int = 1,
-         fleet_only: bool = False) -> int:
+         fleet_only: bool = False, repeat: int = 3) -> int:
     from rich.console import Console
 
     console = console or Console()
@@ -408,8 +442,9 @@ def main(quick: bool = False, json_path: Path | None = None, console=None, agent
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
     rows, raw = run(quick=quick, progress=lambda m: console.print(f"[dim]measuring {m} ...[/]"),
-                    agents_per_process=agents_per_process, fleet_only=fleet_only)
+                    agents_per_process=agents_per_process, fleet_only=fleet_only, repeat=repeat)
     flags = "".join((" --quick" if quick else "", " --fleet-only" if fleet_only else "",
+                     f" --repeat {repeat}" if repeat != 3 and not quick else "",
                      f" --agents-per-process {agents_per_process}" if agents_per_process != 1 else ""))
     console.print(render(rows, f"neurotwin bench{flags} ({os.cpu_count()} cores, "
                                f"1-min load {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end)"))
@@ -418,6 +453,6 @@ def main(quick: bool = False, json_path: Path | None = None, console=None, agent
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps({"rows": [dataclasses.asdict(r) for r in rows], "raw": raw, "quick": quick,
                                          "fleet_only": fleet_only, "agents_per_process": agents_per_process,
-                                         "load": os.getloadavg()}, indent=2, default=float))
+                                         "repeat": repeat, "load": os.getloadavg()}, indent=2, default=float))
         console.print(f"saved {json_path}")
     return 0

@@ -544,6 +544,10 @@ def bench(
         "--agents-per-process", min=1,
         help="Edge agents hosted in each fleet edge process (1: one process per UAV, as issue 3's "
              "targets assume).")] = 1,
+    repeat: Annotated[int, typer.Option(
+        "--repeat", min=1,
+        help="Runs of each fleet (flock6 and deploy15 take turns); the rows show medians, start-up "
+             "and stepping also their range, and the targets are judged on the medians.")] = 3,
 ) -> None:
     """Measure SNN, cloud, sim and fleet costs and print them against their goals (issues 3, 7)."""
     from deploy.bench import main as bench_main
@@ -551,7 +555,7 @@ def bench(
     if quick and fleet_only:
         fail("--quick skips the fleets and --fleet-only measures only them: choose one")
     raise typer.Exit(bench_main(quick=quick, json_path=json_out, console=console,
-                                agents_per_process=agents_per_process, fleet_only=fleet_only))
+                                agents_per_process=agents_per_process, fleet_only=fleet_only, repeat=repeat))
 
 
 from deploy.chaos_cli import chaos_app  # noqa: E402 - the chaos sub-app (issue 4)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -60,11 +61,28 @@ def test_a_scenario_without_targets_gets_no_judgement() -> None:
     assert all(r.ok is None for r in rows)
 
 
+def test_repeated_runs_are_summarised_by_median_and_range() -> None:
+    runs = [fleet(0.8, 4.4), fleet(1.2, 3.6), fleet(0.9, 3.9)]
+    summary = bench.fleet_summary(runs)
+    assert summary["runs"] == 3
+    assert summary["stepping_s"] == 3.9 and summary["startup_s"] == 0.9  # medians, not means
+    assert (summary["stepping_s_min"], summary["stepping_s_max"]) == (3.6, 4.4)
+    assert (summary["startup_s_min"], summary["startup_s_max"]) == (0.8, 1.2)
+    assert math.isclose(summary["wall_s"], float(np.median([r["wall_s"] for r in runs])))
+    stepping = row(bench.fleet_rows("flock6", summary, SIM, 5000), "flock6 stepping")
+    assert stepping.ok is True and stepping.value == 3.9  # judged on the median; the worst run missed
+    assert "median of 3: 3.60-4.40" in stepping.what
+    with pytest.raises(ValueError, match="no fleet runs"):
+        bench.fleet_summary([])
+
+
 def test_run_refuses_contradictory_or_bad_options() -> None:
     with pytest.raises(ValueError, match="choose one"):
         bench.run(quick=True, fleet_only=True)
     with pytest.raises(ValueError, match=">= 1"):
         bench.run(agents_per_process=0)
+    with pytest.raises(ValueError, match="--repeat must be >= 1"):
+        bench.run(repeat=0)
 
 
 def test_cli_rejects_bad_options_before_measuring() -> None:
@@ -73,3 +91,5 @@ def test_cli_rejects_bad_options_before_measuring() -> None:
     assert both.exit_code == 2 and "choose one" in both.output
     zero = runner.invoke(app, ["bench", "--agents-per-process", "0"])
     assert zero.exit_code == 2
+    no_runs = runner.invoke(app, ["bench", "--repeat", "0"])
+    assert no_runs.exit_code == 2 and "--repeat" in no_runs.output
