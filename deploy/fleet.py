@@ -22,6 +22,9 @@ fork), waits for their liveliness tokens, then acts as the lockstep clock and th
   it finished ``j``. The stop tick goes out with the last bundle, so the last tick is done when
   the edges' final log chunks are in.
 
+In lockstep the edge processes run under Linux's ``SCHED_BATCH`` (`deploy.zygote.batch_scheduling`):
+a batch wakes every edge, and a woken edge that preempts the running process costs both their caches.
+
 At the end (success, failure or Ctrl-C) every process it started is stopped (SIGTERM, then
 SIGKILL) and waited for; their logs are in ``<run>/logs``. A process that dies is reported with its
 name and exit status.
@@ -53,7 +56,7 @@ from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario, dumps
 from common.transport import ZenohTransport, free_loopback_port
 from deploy.sim import LinkCounters, SimResult
-from deploy.zygote import ForkedProcess, Zygote, ZygoteError, die_with_parent
+from deploy.zygote import ForkedProcess, Zygote, ZygoteError, batch_scheduling, die_with_parent
 
 log = logging.getLogger("neurotwin.fleet")
 
@@ -106,6 +109,12 @@ def child_env() -> dict[str, str]:
     return env
 
 
+def _die_with_parent_batch() -> None:
+    """Popen ``preexec_fn`` of a process started under SCHED_BATCH."""
+    die_with_parent()
+    batch_scheduling()
+
+
 @dataclass
 class ProcessGroup:
     """The OS processes one launcher started; `stop_all` leaves none behind."""
@@ -113,15 +122,18 @@ class ProcessGroup:
     log_dir: Path
     procs: list[ManagedProcess] = field(default_factory=list)
     zygote: Zygote | None = None  # set: services (`python -m deploy.process ...`) are forked from it
+    batch: set[str] = field(default_factory=set)  # names started under SCHED_BATCH (zygote.batch_scheduling)
 
     def start_zygote(self, run_dir: Path) -> None:
         """Start a zygote (`deploy.zygote`) to fork the services from; its preload runs meanwhile."""
         self.zygote = Zygote.start(run_dir, self.log_dir / "zygote.log", child_env(), preexec_fn=die_with_parent)
 
     def start(self, name: str, argv: list[str]) -> ManagedProcess:
+        """Start process ``name`` (again, on a restart: the same scheduling policy, ``batch``)."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
-        popen = self._fork(name, argv, log_path)
+        batch = name in self.batch
+        popen = self._fork(name, argv, log_path, batch)
         # every process gets its own process group (the launcher signals it with killpg; a Ctrl-C in
         # the terminal reaches only the launcher, which stops them all) in the launcher's session. A
         # session of its own (setsid), as before, was also a scheduler autogroup each (Linux's
@@ -130,18 +142,19 @@ class ProcessGroup:
         if popen is None:
             with open(log_path, "ab") as log:  # append: a restarted process keeps its predecessor's log
                 popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                         env=child_env(), process_group=0, preexec_fn=die_with_parent)
+                                         env=child_env(), process_group=0,
+                                         preexec_fn=_die_with_parent_batch if batch else die_with_parent)
         proc = ManagedProcess(name, popen, log_path)
         self.procs.append(proc)
         return proc
 
-    def _fork(self, name: str, argv: list[str], log_path: Path) -> ForkedProcess | None:
+    def _fork(self, name: str, argv: list[str], log_path: Path, batch: bool) -> ForkedProcess | None:
         """A service forked from the zygote, or None (no zygote, not a service, or the zygote failed:
         then it is closed and every later process starts as a fresh interpreter)."""
         if self.zygote is None or argv[:3] != [sys.executable, "-m", "deploy.process"]:
             return None
         try:
-            return self.zygote.fork(name, argv[2], argv[3:], log_path)
+            return self.zygote.fork(name, argv[2], argv[3:], log_path, batch=batch)
         except ZygoteError as exc:
             log.warning("zygote: %s; starting fresh interpreters instead", exc)
             self.close_zygote()
@@ -458,6 +471,12 @@ def run_fleet(
         procs.start("cloud", argv["cloud"])
         for group in edge_groups(ids, agents_per_process):
             name = edge_process_name(group)
+            if not realtime:
+                # lockstep: the edges' wake-ups do not preempt (SCHED_BATCH, `zygote.batch_scheduling`);
+                # measured: deploy15 stepping -12 % (7 of 8 interleaved pairs), flock6 -8.5 % (6 of 6).
+                # Not in realtime, where an edge's wake-up is due on the wall clock; not the cloud
+                # or router, on every batch's critical path (no gain measured for the cloud)
+                procs.batch.add(name)
             spec = str(group[0]) if len(group) == 1 else f"{group[0]}-{group[-1]}"
             argv[name] = python_argv("deploy.process", "edge", "--uav", spec, *common_args,
                                      "--checkpoint-dir", str(run_dir / "checkpoints"))

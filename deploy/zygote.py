@@ -13,8 +13,9 @@ keeps numpy's BLAS from starting its thread pool; the zygote checks that it is s
 after the preload and refuses to fork otherwise (the launcher then starts fresh interpreters).
 
 Protocol (private pipes to the launcher): the launcher writes one JSON request per line on the
-zygote's stdin, ``{"name", "module", "args", "log"}``; the zygote answers ``pid <pid>`` (or
-``error <why>``) on its stdout, and ``exit <pid> <code>`` when a child ends (``code`` as
+zygote's stdin, ``{"name", "module", "args", "log"}`` (and ``"batch": true`` for
+`batch_scheduling`); the zygote answers ``pid <pid>`` (or ``error <why>``) on its stdout, and
+``exit <pid> <code>`` when a child ends (``code`` as
 `subprocess.Popen.returncode`: negative for a signal). EOF on stdin ends the zygote; its
 children die with it (``PR_SET_PDEATHSIG``), as Popen'd services die with the launcher.
 
@@ -51,6 +52,19 @@ def die_with_parent() -> None:
     (or zygote) never leaves a fleet behind. A Popen ``preexec_fn``, and a forked service's first step."""
     with contextlib.suppress(OSError, AttributeError):  # not Linux: the launcher's own cleanup still runs
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def batch_scheduling() -> None:
+    """Put the calling thread, and every thread it starts later, under Linux's ``SCHED_BATCH``
+    policy: the same CFS share of the CPU as before, but a wake-up of this process no longer
+    preempts the one running (it waits for that one's slice or its next sleep). The launcher asks
+    for it for the edges of a lockstep fleet (`deploy.fleet.run_fleet`): many processes that each
+    wake once a batch on a 2-vCPU machine; fewer preemptions are fewer cold caches. No-op where
+    the policy does not exist. A Popen ``preexec_fn``, and a forked service's first step."""
+    policy = getattr(os, "SCHED_BATCH", None)
+    if policy is not None:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, os.sched_param(0))
 
 
 # --------------------------------------------------------------------------- the zygote process
@@ -128,6 +142,8 @@ def _become(request: dict, zygote: int, wake_r: int, wake_w: int) -> int:
     os.close(wake_w)
     os.setpgid(0, 0)  # its own process group (killpg), in the launcher's session: see deploy.fleet.ProcessGroup.start
     die_with_parent()
+    if request.get("batch") is True:
+        batch_scheduling()  # before Zenoh starts its threads: they inherit the policy
     if os.getppid() != zygote:  # the zygote died between the fork and the prctl
         return 1
     ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_NAME, str(request["name"]).encode()[:15])
@@ -280,10 +296,12 @@ class Zygote:
                 raise ZygoteError(f"the zygote exited: {self._why_gone()}")
 
     def fork(self, name: str, module: str, args: Sequence[str], log_path: Path,
-             timeout: float = READY_TIMEOUT_S) -> ForkedProcess:
-        """Fork a service that runs ``module.main(args)`` with stdout and stderr on ``log_path``."""
+             timeout: float = READY_TIMEOUT_S, batch: bool = False) -> ForkedProcess:
+        """Fork a service that runs ``module.main(args)`` with stdout and stderr on ``log_path``
+        (``batch``: under `batch_scheduling`)."""
         self.wait_ready(timeout)
-        request = json.dumps({"name": name, "module": module, "args": list(args), "log": str(log_path)})
+        request = json.dumps({"name": name, "module": module, "args": list(args), "log": str(log_path),
+                              "batch": bool(batch)})
         with self._request_lock:
             with self._cond:
                 seen = len(self._replies)

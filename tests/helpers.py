@@ -35,8 +35,8 @@ def stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
         proc.wait(5)
 
 
-def processes_mentioning(text: str) -> list[str]:
-    """Command lines of live processes that mention ``text`` (to find orphans)."""
+def processes_mentioning(text: str, pids: bool = False) -> list:
+    """Command lines (``pids``: PIDs) of live processes that mention ``text`` (to find orphans)."""
     found = []
     for pid in os.listdir("/proc"):
         if not pid.isdigit() or int(pid) == os.getpid():
@@ -46,7 +46,7 @@ def processes_mentioning(text: str) -> list[str]:
         except OSError:
             continue
         if text in cmd:
-            found.append(cmd)
+            found.append(int(pid) if pids else cmd)
     return found
 
 

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,15 +25,38 @@ def short_flock():
     return load_builtin("flock6").with_steps(120)
 
 
+def scheduling_policies(run_dir) -> dict[str, set[int]]:
+    """The scheduling policies of every thread of the run's edge and cloud processes, by role
+    (forked services by their ``comm``, fresh interpreters by their command line)."""
+    found: dict[str, set[int]] = {}
+    for pid in processes_mentioning(str(run_dir), pids=True):
+        try:
+            comm = Path(f"/proc/{pid}/comm").read_text().strip()
+            cmd = Path(f"/proc/{pid}/cmdline").read_text().replace("\0", " ")
+            role = next((r for r in ("edge", "cloud") if comm.startswith(r) or f"deploy.process {r} " in cmd), None)
+            if role is None:
+                continue  # the zygote
+            found.setdefault(role, set()).update(os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task"))
+        except OSError:
+            continue  # a thread or process that ended meanwhile
+    return found
+
+
 @pytest.fixture(scope="module")
 def fleet_and_sim(short_flock, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("fleet")
-    fleet = run_fleet(short_flock, run_dir)
-    return run_dir, fleet, run_sim(short_flock)
+    policies: dict[str, set[int]] = {}
+
+    def sample(done, _recorder):
+        if done >= 60 and not policies:
+            policies.update(scheduling_policies(run_dir))
+
+    fleet = run_fleet(short_flock, run_dir, on_batch=sample)
+    return run_dir, fleet, run_sim(short_flock), policies
 
 
 def test_fleet_matches_sim(fleet_and_sim):
-    _, fleet, sim = fleet_and_sim
+    _, fleet, sim, _ = fleet_and_sim
     f, s = fleet.record, sim.record
     assert np.array_equal(f.spikes, s.spikes)
     for name in ("edge_p", "edge_v", "twin_p", "twin_v", "u", "u_hat", "targets"):
@@ -47,8 +71,14 @@ def test_fleet_matches_sim(fleet_and_sim):
     assert np.array_equal(fleet.raster[key], sim.raster[skey])
 
 
+def test_lockstep_edges_run_under_sched_batch(fleet_and_sim):
+    *_, policies = fleet_and_sim
+    # every thread of every edge (Zenoh's too: started after the policy was set), and only the edges
+    assert policies == {"edge": {os.SCHED_BATCH}, "cloud": {os.SCHED_OTHER}}
+
+
 def test_fleet_leaves_no_process_and_writes_logs(fleet_and_sim):
-    run_dir, _, _ = fleet_and_sim
+    run_dir, *_ = fleet_and_sim
     assert not processes_mentioning(str(run_dir))
     logs = sorted(p.name for p in (run_dir / "logs").iterdir())
     # the services were forked from the zygote (deploy.zygote), whose log is kept only if not empty
@@ -96,7 +126,14 @@ def test_cli_fleet_up_writes_fleet_report(tmp_path):
 
 
 def test_realtime_fleet_flies_close_to_the_lockstep_reference(short_flock, tmp_path):
-    fleet = run_fleet(short_flock, tmp_path, realtime=True, speed=1.0)
+    policies: dict[str, set[int]] = {}
+
+    def sample(done, _recorder):
+        if done >= 60 and not policies:
+            policies.update(scheduling_policies(tmp_path))
+
+    fleet = run_fleet(short_flock, tmp_path, realtime=True, speed=1.0, on_batch=sample)
+    assert policies == {"edge": {os.SCHED_OTHER}, "cloud": {os.SCHED_OTHER}}  # wake-ups due on the wall clock
     sim = run_sim(short_flock)
     f, s = fleet.record, sim.record
     # every step was flown and logged, every scheduled reference sent
@@ -110,8 +147,15 @@ def test_realtime_fleet_flies_close_to_the_lockstep_reference(short_flock, tmp_p
 
 def test_agents_sharing_a_host_process_give_the_same_run(short_flock, fleet_and_sim, tmp_path):
     # also the fresh-interpreter path (no zygote): same run
-    _, _, sim = fleet_and_sim
-    hosted = run_fleet(short_flock, tmp_path, agents_per_process=3, fork_services=False)
+    _, _, sim, _ = fleet_and_sim
+    policies: dict[str, set[int]] = {}
+
+    def sample(done, _recorder):
+        if done >= 60 and not policies:
+            policies.update(scheduling_policies(tmp_path))
+
+    hosted = run_fleet(short_flock, tmp_path, agents_per_process=3, fork_services=False, on_batch=sample)
+    assert policies == {"edge": {os.SCHED_BATCH}, "cloud": {os.SCHED_OTHER}}  # set by Popen's preexec_fn too
     assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["cloud.log", "edges1-3.log", "edges4-6.log",
                                                                      "router.log"]
     assert not processes_mentioning(str(tmp_path))
@@ -161,7 +205,7 @@ def _established_tcp(pid: int) -> int:
 
 
 def test_direct_links_give_the_same_run_over_links_that_skip_the_router(short_flock, fleet_and_sim, tmp_path):
-    _, _, sim = fleet_and_sim
+    _, _, sim, _ = fleet_and_sim
     links: dict[str, int] = {}
     pids: dict[str, int] = {}
     import deploy.fleet as fleet_mod
