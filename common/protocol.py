@@ -697,6 +697,9 @@ class Tick(_Message):
     Membership, as the clock saw it from liveliness when it issued the tick (so every service
     changes it at the same step): ``active`` lists the UAVs in the fleet (empty: all), and
     ``cloud_up`` says whether the cloud serves this tick (when False no edge waits for it).
+    ``cloud_epoch`` counts the cloud's appearances the clock had seen (1: the first cloud, 2 after
+    a restart; 0: not counted): an edge that has seen fewer waits for the cloud the clock saw
+    instead of flying on because it still thinks the cloud is gone.
     """
 
     seq: int
@@ -707,10 +710,11 @@ class Tick(_Message):
     stop: bool = False
     active: tuple[int, ...] = ()
     cloud_up: bool = True
+    cloud_epoch: int = 0
 
     @staticmethod
     def _check(seq: Any, step0: Any, n: Any, need_refs: Any, need_states: Any, stop: Any, active: Any,
-               cloud_up: Any) -> dict[str, Any]:
+               cloud_up: Any, cloud_epoch: Any = 0) -> dict[str, Any]:
         fields = {
             "seq": _int("seq", seq, 0),
             "step0": _int("step0", step0, 0),
@@ -719,6 +723,7 @@ class Tick(_Message):
             "need_states": _need("need_states", need_states),
             "stop": _bool("stop", stop),
             "cloud_up": _bool("cloud_up", cloud_up),
+            "cloud_epoch": _int("cloud_epoch", cloud_epoch, 0),
         }
         fields["active"] = _uav_ids("active", active)
         return fields
@@ -735,6 +740,7 @@ class Tick(_Message):
             "stop": self.stop,
             "active": list(self.active),
             "cloud_up": self.cloud_up,
+            "cloud_epoch": self.cloud_epoch,
         }
 
     def encode(self) -> bytes:
@@ -742,13 +748,14 @@ class Tick(_Message):
 
 
 _TICK_REQUIRED = ("seq", "step0", "n", "need_refs", "need_states", "stop")
-_TICK_OPTIONAL = ("active", "cloud_up")
+_TICK_OPTIONAL = ("active", "cloud_up", "cloud_epoch")
 
 
 def _tick_of(m: dict) -> Tick:
     return Tick._from_checked(Tick._check(
         seq=m["seq"], step0=m["step0"], n=m["n"], need_refs=m["need_refs"], need_states=m["need_states"],
         stop=m["stop"], active=m.get("active", ()), cloud_up=m.get("cloud_up", True),
+        cloud_epoch=m.get("cloud_epoch", 0),
     ))
 
 

@@ -228,6 +228,8 @@ class FleetRecorder:
         self.cloud_steps = 0  # steps of cloud record received
         self.summaries: dict[int, harness.EdgeSummary] = {}
         self.alive: set[str] = set()
+        self._cloud_key = protocol.cloud_alive_key(fleet)
+        self.cloud_epoch = 0  # appearances of the cloud's token seen
         self.steps_done = 0
         self.subs = [
             transport.subscribe(harness.progress_key(fleet), self._on_manifest),
@@ -241,6 +243,8 @@ class FleetRecorder:
 
     def _on_alive(self, key: str, alive: bool) -> None:
         with self.cond:
+            if alive and key == self._cloud_key and key not in self.alive:
+                self.cloud_epoch += 1  # a (re)appeared cloud (`protocol.Tick.cloud_epoch`)
             (self.alive.add if alive else self.alive.discard)(key)
             self.alive_changes += 1
             self.cond.notify_all()
@@ -378,11 +382,12 @@ def edge_process_name(group: list[int]) -> str:
     return f"edge{group[0]}" if len(group) == 1 else f"edges{group[0]}-{group[-1]}"
 
 
-def _members(rec: FleetRecorder, fleet: str, ids: list[int]) -> tuple[list[int], bool]:
-    """The clock's liveliness view: UAVs whose edge is up, and whether the cloud is."""
+def _members(rec: FleetRecorder, fleet: str, ids: list[int]) -> tuple[list[int], bool, int]:
+    """The clock's liveliness view: UAVs whose edge is up, whether the cloud is, and its epoch."""
     with rec.cond:
-        alive = set(rec.alive)
-    return [u for u in ids if protocol.uav_alive_key(fleet, u) in alive], protocol.cloud_alive_key(fleet) in alive
+        alive, epoch = set(rec.alive), rec.cloud_epoch
+    return ([u for u in ids if protocol.uav_alive_key(fleet, u) in alive], protocol.cloud_alive_key(fleet) in alive,
+            epoch)
 
 
 def _tokens_of(target: str, fleet: str, ids: list[int], rec: FleetRecorder) -> set[str]:
@@ -514,14 +519,14 @@ def run_fleet(
                 # run deterministic, and the clock is off the critical path
                 if len(members_of) < len(batches) and len(ticks) < j + TICK_WINDOW:
                     first = len(ticks)
-                    members, cloud_up = _members(rec, fleet, ids)  # one liveliness view per bundle
+                    members, cloud_up, epoch = _members(rec, fleet, ids)  # one liveliness view per bundle
                     while len(ticks) < min(len(batches), first + TICK_BUNDLE):
                         seq = len(ticks)
                         s0, sn = batches[seq]
                         before = set(members_of[seq - 1]) if seq > 0 else set()
                         need = {u: seq - 1 for u in members if u in before}
                         ticks.append(protocol.Tick(seq=seq, step0=s0, n=sn, need_states=need, active=tuple(members),
-                                                   cloud_up=cloud_up))
+                                                   cloud_up=cloud_up, cloud_epoch=epoch))
                         members_of.append(members)
                     if len(ticks) == len(batches):  # the stop tick goes with the last bundle: the last
                         # batch is done when the edges' final flight-log chunks say so
@@ -582,7 +587,7 @@ def run_fleet(
         if not realtime and applied:  # again, for a service (re)started after it went out
             transport.put(protocol.tick_key(fleet), ticks[-1].encode())
         steps = scenario.steps
-        final_members, _ = _members(rec, fleet, ids)
+        final_members, _, _ = _members(rec, fleet, ids)
         recorder.wait(lambda: all(u in rec.summaries for u in final_members), STEP_TIMEOUT_S, procs,
                       "the edges' summaries")
         # a death the run outlived is still an error: a killed process's token can vanish (its socket

@@ -74,6 +74,7 @@ class EdgeService(ServiceShell):
         self._manifests: dict[int, harness.CloudManifest] = {}
         self._fixed = scenario.schedule.kind in ("paper", "periodic")  # references only at fixed steps
         self._cloud_gone = False  # set when the cloud's token vanishes (not before it was first seen)
+        self._cloud_epoch = 0  # appearances of the cloud's token seen (`protocol.Tick.cloud_epoch`)
         self._last_ref_seq = -1
         self._last_tick = -1
         self._done_tick = -1  # the seq of the last batch stepped, whose telemetry is out (lockstep: its tick)
@@ -166,6 +167,8 @@ class EdgeService(ServiceShell):
     def _on_cloud(self, key: str, alive: bool) -> None:
         with self._cond:
             back = alive and self._cloud_gone  # a cloud that was gone is back (restart, router restart)
+            if alive and (back or self._cloud_epoch == 0):
+                self._cloud_epoch += 1
             self._cloud_gone = not alive
             cached = list(self._tele.values()) if back else []
             self._cond.notify_all()
@@ -194,11 +197,18 @@ class EdgeService(ServiceShell):
 
     # ------------------------------------------------------------------ lockstep: is a tick ready
 
+    def _cloud_gone_for(self, tick: protocol.Tick) -> bool:
+        """The cloud that served ``tick`` when the clock issued it is gone: no wait for it. Not when
+        the clock had seen a later cloud than we have (a restart whose token is not here yet): then
+        the tick's references will come, and flying on without them would leave that cloud
+        resuming from telemetry we stepped past. Call with ``_cond`` held."""
+        return self._cloud_gone and tick.cloud_epoch <= self._cloud_epoch
+
     def _ready(self, tick: protocol.Tick) -> bool:
         """Whether `handle_tick` would not wait for ``tick`` (call with ``_cond`` held)."""
         if tick.stop or tick.seq <= self._last_tick or (tick.active and self.uav not in tick.active):
             return True
-        if tick.cloud_up and not self._cloud_gone:
+        if tick.cloud_up and not self._cloud_gone_for(tick):
             manifest = self._manifests.get(tick.seq)
             if manifest is None:
                 if not (self._fixed and is_fixed_send_step(self.scenario.schedule, tick.step0)
@@ -214,13 +224,15 @@ class EdgeService(ServiceShell):
 
     # ------------------------------------------------------------------ stepping
 
-    def _wait(self, ready: Callable[[], bool], timeout: float, what: str = "") -> bool:
-        """Wait until ``ready()`` or the cloud is gone or the timeout; True when ready."""
+    def _wait(self, ready: Callable[[], bool], timeout: float, what: str = "",
+              tick: protocol.Tick | None = None) -> bool:
+        """Wait until ``ready()`` or the cloud is gone (the one that served ``tick``, if given) or
+        the timeout; True when ready."""
         deadline = time.monotonic() + timeout
         with self._cond:
             while not ready():
                 left = deadline - time.monotonic()
-                if left <= 0 or self._cloud_gone:
+                if left <= 0 or (self._cloud_gone if tick is None else self._cloud_gone_for(tick)):
                     if left <= 0:
                         log.warning("uav %d: gave up waiting %g s for %s", self.uav, timeout, what or "a message")
                     return ready()
@@ -246,7 +258,7 @@ class EdgeService(ServiceShell):
         if tick.cloud_up:
             fixed = self._fixed and is_fixed_send_step(self.scenario.schedule, step0)
             manifest_ok = self._wait(lambda: tick.seq in self._manifests or (fixed and self._ref_settled(step0)),
-                                     WAIT_S, f"the references of tick {tick.seq}")
+                                     WAIT_S, f"the references of tick {tick.seq}", tick)
             with self._cond:
                 manifest = self._manifests.pop(tick.seq, None)
                 settled = fixed and self._ref_settled(step0)
@@ -255,7 +267,7 @@ class EdgeService(ServiceShell):
             wanted = manifest.ref_steps.get(self.uav, ()) if manifest else ((step0,) if settled else ())
             if wanted:
                 self._wait(lambda: all(self._ref_settled(s) for s in wanted), WAIT_S,
-                           f"references for steps {list(wanted)}")
+                           f"references for steps {list(wanted)}", tick)
             elif not manifest_ok:
                 log.info("uav %d: no manifest for tick %d (cloud silent), flying on the SNN", self.uav, tick.seq)
         return self.run_steps(tick.seq, step0, n, self._lockstep_refs)

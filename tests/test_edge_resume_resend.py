@@ -52,6 +52,29 @@ def test_a_returning_cloud_gets_all_the_kept_telemetry_oldest_first():
     edge.close()
 
 
+def test_a_tick_for_a_cloud_the_edge_has_not_seen_yet_waits_for_its_references():
+    # the clock saw the restarted cloud's token before this edge did: the ticks it then issued
+    # (cloud_epoch 2) carry references; flying on without them (the edge still thinks the cloud is
+    # gone) let edges run past the telemetry the restarted cloud resumes from (cloud kill
+    # experiment: a 10 s stall and a diverged twin, 2 runs in 6 with the edges under SCHED_BATCH)
+    edge, cloud_side, seen = _edge_and_cloud_side(200, 3)
+    edge._inline = True
+    token = cloud_side.declare_token(protocol.cloud_alive_key(FLEET))  # the first cloud: epoch 1
+    token.undeclare()  # ... is gone
+    sc = edge.scenario
+    (k0, n0), (k1, n1) = batch_plan(sc.schedule, sc.steps)[:2]
+    served_by_the_dead_cloud = protocol.Tick(seq=0, step0=k0, n=n0, cloud_up=True, cloud_epoch=1)
+    served_by_its_successor = protocol.Tick(seq=1, step0=k1, n=n1, need_states={3: 0}, cloud_up=True, cloud_epoch=2)
+    bundle = protocol.TickBundle((served_by_the_dead_cloud, served_by_its_successor))
+    edge._on_tick(protocol.tick_key(FLEET), bundle.encode())
+    assert seen == [0]  # tick 0 flown at once (no wait for a dead cloud), tick 1 held
+    cloud_side.declare_token(protocol.cloud_alive_key(FLEET))  # the successor's token reaches the edge
+    assert seen == [0, 0]  # telemetry re-sent for it to resume from; tick 1 still waits for its reference
+    cloud_side.put(protocol.ref_key(FLEET, 3), protocol.encode_reference(3, k1, 0, [0.1, 0.0, 0.0], "cloud"))
+    assert seen == [0, 0, 1] and edge._last_ref_seq == 0  # stepped with the successor's reference
+    edge.close()
+
+
 def test_a_cloud_that_was_never_gone_gets_no_resend():
     edge, cloud_side, seen = _edge_and_cloud_side(100, 2)
     _fly(edge, 3)

@@ -195,7 +195,7 @@ def test_encodings_are_the_documented_maps() -> None:
     assert b.encode() == msgpack.packb(expect, use_bin_type=True) == P.decode_state(b.encode()).encode()
     t = Tick(seq=3, step0=9, n=2, need_refs={5: 1, 2: 0}, need_states=MappingProxyType({1: -1}), active=[4, 2, 4])
     expect = {"v": 1, "k": "tick", "seq": 3, "step0": 9, "n": 2, "need_refs": {2: 0, 5: 1}, "need_states": {1: -1},
-              "stop": False, "active": [2, 4], "cloud_up": True}
+              "stop": False, "active": [2, 4], "cloud_up": True, "cloud_epoch": 0}
     assert t.encode() == msgpack.packb(expect, use_bin_type=True)
     assert list(t.need_refs) == [2, 5] and t.active == (2, 4)
     ref = Reference(2, 5, 1, [0.0, 1.0, 2.0], twin=np.zeros(6), mac=b"m")
@@ -220,6 +220,9 @@ def test_tick_maps_and_ids_take_numpy_ints_and_reject_bools() -> None:
     _raises("active", Tick, 1, 0, active={1, 2})
     _raises("stop", Tick, 1, 0, stop=1)
     _raises("cloud_up", Tick, 1, 0, cloud_up=None)
+    _raises("cloud_epoch", Tick, 1, 0, cloud_epoch=-1)
+    _raises("cloud_epoch", Tick, 1, 0, cloud_epoch=True)
+    assert Tick(1, 0, cloud_epoch=np.int64(2)).cloud_epoch == 2
     assert Tick(1, 0, stop=np.bool_(True)).stop is True
     assert Tick(1, 0, active=[3, 1, 3, 2]).active == (1, 2, 3)
     keep = [2, 3]
