@@ -201,7 +201,9 @@ class EdgeService(ServiceShell):
         """The cloud that served ``tick`` when the clock issued it is gone: no wait for it. Not when
         the clock had seen a later cloud than we have (a restart whose token is not here yet): then
         the tick's references will come, and flying on without them would leave that cloud
-        resuming from telemetry we stepped past. Call with ``_cond`` held."""
+        resuming from telemetry we stepped past. Our epoch is the appearances of the token we saw,
+        or the clock's count in the ticks we stepped while we saw the cloud, whichever is higher
+        (an edge started after a cloud restart counts one appearance only). Call with ``_cond`` held."""
         return self._cloud_gone and tick.cloud_epoch <= self._cloud_epoch
 
     def _ready(self, tick: protocol.Tick) -> bool:
@@ -436,6 +438,9 @@ class EdgeService(ServiceShell):
         if self._last_tick < 0 and tick.step0 > 0:
             self._log_from = tick.step0  # joined mid-run: log from here
         self._last_tick = tick.seq
+        with self._cond:
+            if not self._cloud_gone:  # the clock's count for the cloud we see (we may have joined after a restart)
+                self._cloud_epoch = max(self._cloud_epoch, tick.cloud_epoch)
         self.step_batch(tick)
         if not tick.cloud_up or self._cloud_gone:
             self._ack(tick.seq)

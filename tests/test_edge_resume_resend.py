@@ -75,6 +75,25 @@ def test_a_tick_for_a_cloud_the_edge_has_not_seen_yet_waits_for_its_references()
     edge.close()
 
 
+def test_an_edge_started_after_a_cloud_restart_takes_the_clocks_count():
+    # this edge saw one appearance of the cloud's token, the clock two (the cloud had restarted
+    # before the edge started): when that cloud dies, the ticks issued for it must not hold the edge
+    edge, cloud_side, seen = _edge_and_cloud_side(200, 4)
+    edge._inline = True
+    token = cloud_side.declare_token(protocol.cloud_alive_key(FLEET))
+    sc = edge.scenario
+    plan = batch_plan(sc.schedule, sc.steps)
+    cloud_side.put(protocol.ref_key(FLEET, 4), protocol.encode_reference(4, plan[0][0], 0, [0.1, 0.0, 0.0], "cloud"))
+    first = protocol.Tick(seq=0, step0=plan[0][0], n=plan[0][1], cloud_up=True, cloud_epoch=2)
+    edge._on_tick(protocol.tick_key(FLEET), first.encode())
+    assert seen == [0]  # stepped with the cloud's reference
+    token.undeclare()  # the cloud dies with ticks for it in flight
+    in_flight = protocol.Tick(seq=1, step0=plan[1][0], n=plan[1][1], need_states={4: 0}, cloud_up=True, cloud_epoch=2)
+    edge._on_tick(protocol.tick_key(FLEET), in_flight.encode())
+    assert seen == [0, 1]  # flown at once on the SNN: no wait for a dead cloud
+    edge.close()
+
+
 def test_a_cloud_that_was_never_gone_gets_no_resend():
     edge, cloud_side, seen = _edge_and_cloud_side(100, 2)
     _fly(edge, 3)
