@@ -46,7 +46,7 @@ QueryHandler = Callable[[str], "bytes | None"]
 # payloads >= 3 KB -- here the flight-log chunks and the cloud's record). Filling the fresh pool
 # costs a page fault and a page clear per 4 KiB in every process: measured on deploy15, an edge
 # took ~2,500 page faults in 1.5 s of stepping with it and ~250 without (its kernel time 29 % -> 13 %),
-# and the fleet stepped in 2.10 s instead of 2.67 s (mean of 4 interleaved pairs). Our payloads
+# and the fleet's stepping fell by about a quarter (README, performance). Our payloads
 # are small and our hosts are separate machines in a real deployment, so it is off unless a
 # Zenoh config file given to us sets it.
 SHARED_MEMORY = False

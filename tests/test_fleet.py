@@ -42,15 +42,21 @@ def scheduling_policies(run_dir) -> dict[str, set[int]]:
     return found
 
 
-@pytest.fixture(scope="module")
-def fleet_and_sim(short_flock, tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("fleet")
+def policy_sampler(run_dir) -> tuple[dict[str, set[int]], object]:
+    """An ``on_batch`` callback that records `scheduling_policies` once, mid-run, and its dict."""
     policies: dict[str, set[int]] = {}
 
     def sample(done, _recorder):
         if done >= 60 and not policies:
             policies.update(scheduling_policies(run_dir))
 
+    return policies, sample
+
+
+@pytest.fixture(scope="module")
+def fleet_and_sim(short_flock, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("fleet")
+    policies, sample = policy_sampler(run_dir)
     fleet = run_fleet(short_flock, run_dir, on_batch=sample)
     return run_dir, fleet, run_sim(short_flock), policies
 
@@ -126,12 +132,7 @@ def test_cli_fleet_up_writes_fleet_report(tmp_path):
 
 
 def test_realtime_fleet_flies_close_to_the_lockstep_reference(short_flock, tmp_path):
-    policies: dict[str, set[int]] = {}
-
-    def sample(done, _recorder):
-        if done >= 60 and not policies:
-            policies.update(scheduling_policies(tmp_path))
-
+    policies, sample = policy_sampler(tmp_path)
     fleet = run_fleet(short_flock, tmp_path, realtime=True, speed=1.0, on_batch=sample)
     assert policies == {"edge": {os.SCHED_OTHER}, "cloud": {os.SCHED_OTHER}}  # wake-ups due on the wall clock
     sim = run_sim(short_flock)
@@ -148,12 +149,7 @@ def test_realtime_fleet_flies_close_to_the_lockstep_reference(short_flock, tmp_p
 def test_agents_sharing_a_host_process_give_the_same_run(short_flock, fleet_and_sim, tmp_path):
     # also the fresh-interpreter path (no zygote): same run
     _, _, sim, _ = fleet_and_sim
-    policies: dict[str, set[int]] = {}
-
-    def sample(done, _recorder):
-        if done >= 60 and not policies:
-            policies.update(scheduling_policies(tmp_path))
-
+    policies, sample = policy_sampler(tmp_path)
     hosted = run_fleet(short_flock, tmp_path, agents_per_process=3, fork_services=False, on_batch=sample)
     assert policies == {"edge": {os.SCHED_BATCH}, "cloud": {os.SCHED_OTHER}}  # set by Popen's preexec_fn too
     assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["cloud.log", "edges1-3.log", "edges4-6.log",
