@@ -33,7 +33,9 @@ OPS = ("inject", "clear")
 MAX_ERROR = 400
 MAX_FAULT_FIELDS = 32
 COUNTERS = ("sent", "delivered", "dropped", "delayed", "reordered", "duplicated", "corrupted", "undecodable",
-            "expired")
+            "expired", "resent")
+# per fault id: distinct messages the fault's window and target matched, and what it did to them
+FAULT_COUNTERS = ("seen", "dropped", "delayed", "duplicated", "corrupted")
 
 
 def cmd_key(fleet: str) -> str:
@@ -155,30 +157,51 @@ def _counter_map(name: str, x: Any) -> dict[str, dict[str, int]]:
 
 @dataclass(frozen=True, eq=False)
 class ChaosStats(_Message):
-    """A chaos link's counters: per link (``uav/<i>/ref``) and per fault id, see `COUNTERS`;
-    ``commands`` lists the ids of the runtime commands it applied."""
+    """A chaos link's counters, cumulative since the link started: per link (``uav/<i>/ref``, see
+    `COUNTERS`: each distinct message once, ``resent`` the puts of a seq already decided, ``delivered``
+    every put that went out) and per fault id (`FAULT_COUNTERS`, distinct messages); ``commands``
+    lists the ids of the runtime commands it applied. A link reports them as it goes (``seq``
+    counts its reports; ``incarnation`` tells a restarted process's link from its predecessor's),
+    so a kill erases nothing the recorder has: keep the newest report of every incarnation, sum them."""
 
     role: str
     links: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
     faults: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
     commands: tuple[str, ...] = ()
+    incarnation: str = ""
+    seq: int = 0
 
     def __post_init__(self) -> None:
         _set(self, "role", _str("role", self.role))
         _set(self, "links", _counter_map("links", self.links))
         _set(self, "faults", _counter_map("faults", self.faults))
         _set(self, "commands", tuple(_str("commands", c) for c in self.commands))
+        if not isinstance(self.incarnation, str) or len(self.incarnation) > 64:
+            raise ProtocolError("must be a string of at most 64 characters", "incarnation")
+        _set(self, "seq", _int("seq", self.seq, 0))
 
     def encode(self) -> bytes:
         return _pack({"v": SCHEMA_VERSION, "k": "chaos_stats", "role": self.role, "links": dict(self.links),
-                      "faults": dict(self.faults), "commands": list(self.commands)})
+                      "faults": dict(self.faults), "commands": list(self.commands),
+                      "incarnation": self.incarnation, "seq": self.seq})
 
 
 def decode_stats(payload: bytes) -> ChaosStats:
-    m = _unpack(payload, "chaos_stats", ("role", "links", "faults", "commands"))
+    m = _unpack(payload, "chaos_stats", ("role", "links", "faults", "commands"), ("incarnation", "seq"))
     if not isinstance(m["commands"], list):
         raise ProtocolError("must be a list", "commands")
-    return ChaosStats(role=m["role"], links=m["links"], faults=m["faults"], commands=tuple(m["commands"]))
+    return ChaosStats(role=m["role"], links=m["links"], faults=m["faults"], commands=tuple(m["commands"]),
+                      incarnation=m.get("incarnation", ""), seq=m.get("seq", 0))
+
+
+def newest_reports(reports: list[ChaosStats]) -> list[ChaosStats]:
+    """The newest report (highest ``seq``) of every (role, incarnation), in (role, incarnation) order."""
+    best: dict[tuple[str, str], ChaosStats] = {}
+    for s in reports:
+        k = (s.role, s.incarnation)
+        if k not in best or s.seq >= best[k].seq:
+            best[k] = s
+    return [best[k] for k in sorted(best)]
 
 
 def merge_stats(stats: list[ChaosStats]) -> dict[str, Any]:

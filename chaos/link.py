@@ -26,6 +26,7 @@ from __future__ import annotations
 import heapq
 import logging
 import math
+import os
 import threading
 import time
 from collections import Counter
@@ -45,6 +46,7 @@ from common.transport import Handler, LivelinessHandler, QueryHandler, Subscript
 log = logging.getLogger("neurotwin.chaos")
 
 MODES = ("lockstep", "realtime")
+REPORT_EVERY_S = 0.5  # realtime: a link with new counts reports them this often
 
 __all__ = ["MODES", "ChaosTransport", "replay_stats", "wrap"]
 
@@ -80,6 +82,13 @@ class ChaosTransport:
         self._links: dict[str, Counter[str]] = {}
         self._fault_counts: dict[str, Counter[str]] = {}
         self._commands: list[str] = []
+        self._max_seq: dict[str, int] = {}  # link -> highest seq decided (a put of one at or below: resent)
+        self._incarnation = f"{time.time_ns():016x}-{os.getpid()}"  # sorts by start time
+        self._report_seq = 0
+        self._dirty = False  # counters changed since the last report
+        self._fault_dirty = False  # a fault counter changed since the last report
+        self._last_report = 0.0
+        self._report_keys = _report_keys(fleet)
         self._pending: list[tuple[float, int, str, bytes, int]] = []  # (release, order, key, payload, copies)
         self._order = 0
         self._horizon = -1  # lockstep: the highest step the sender has reached (its own puts): releases
@@ -136,10 +145,21 @@ class ChaosTransport:
         with self._lock:
             return ChaosStats(role=self.role, links={k: dict(v) for k, v in self._links.items()},
                               faults={k: dict(v) for k, v in self._fault_counts.items()},
-                              commands=tuple(self._commands))
+                              commands=tuple(self._commands), incarnation=self._incarnation,
+                              seq=self._report_seq)
 
     def publish_stats(self) -> None:
-        self.inner.put(stats_key(self.fleet, self.role), self.stats().encode())
+        """Report the counters on ``chaos/stats/<role>`` (cumulative; the recorder keeps the newest)."""
+        with self._lock:
+            self._report_seq += 1
+            self._dirty = self._fault_dirty = False
+            self._last_report = time.monotonic()
+            payload = self.stats().encode()
+            self.inner.put(stats_key(self.fleet, self.role), payload)
+
+    def _report_if_dirty(self, faults_only: bool = False) -> None:
+        if self._fault_dirty or (self._dirty and not faults_only):
+            _quietly(self.publish_stats)
 
     # ------------------------------------------------------------------ Transport
 
@@ -148,24 +168,41 @@ class ChaosTransport:
         if link is None:
             if key == self._manifest_key and self.mode == "lockstep" and self._pending:
                 self._on_own_manifest(payload)
+            if (key in self._report_keys or _is_edge_report_key(key)
+                    or (key == self._manifest_key and self._fault_dirty)):
+                # the sender marks its progress (or ends a batch): the counters go first, so what the
+                # recorder has when it sees the progress a kill cannot take back
+                self._report_if_dirty()
             self.inner.put(key, payload)
             return
         name, uav, kind = link
-        if not self._faults and not self._pending:  # fast path: nothing to decide or release
-            with self._lock:
-                c = self._links.setdefault(name, Counter())
-                c["sent"] += 1
-                c["delivered"] += 1
-                self.inner.put(key, payload)
-            return
         seq, step = _seq_step(payload, uav, kind)
         with self._lock:
+            self._dirty = True
             c = self._links.setdefault(name, Counter())
+            if seq is not None and seq <= self._max_seq.get(name, -1):
+                c["resent"] += 1  # decided before: the same fate, counted once
+                fate, corrupter = self._decide(name, uav, kind, seq, float(step) if self.mode == "lockstep"
+                                               else self.clock() - self.epoch, len(payload), count=False)
+                if fate.drop:
+                    return
+                if fate.intact or fate.delay > 0:  # a resend is not held back again
+                    self._send(key, payload, 1)
+                    return
+                self._apply(fate, corrupter, key, payload, name, uav, kind, seq, step, Counter(), note=False)
+                return
             c["sent"] += 1
             if seq is None:
                 c["undecodable"] += 1
                 c["delivered"] += 1
                 self.inner.put(key, payload)
+                return
+            self._max_seq[name] = seq
+            if not self._faults and not self._pending:  # nothing to decide or release
+                c["delivered"] += 1
+                self.inner.put(key, payload)
+                if kind == "state" and self._fault_dirty:
+                    self._report_if_dirty(faults_only=True)
                 return
             if self.mode == "lockstep":
                 self._max_step_sent = max(self._max_step_sent, step)
@@ -177,18 +214,21 @@ class ChaosTransport:
             if fate.intact:
                 c["delivered"] += 1
                 self.inner.put(key, payload)
-                return
-            self._apply(fate, corrupter, key, payload, name, uav, kind, seq, step, c)
+            else:
+                self._apply(fate, corrupter, key, payload, name, uav, kind, seq, step, c)
+            if kind == "state" and self._fault_dirty and self.mode == "lockstep":
+                self._report_if_dirty(faults_only=True)  # an edge's batch is done: what its faults did
 
     def _decide(self, name: str, uav: int, kind: str, seq: int, t: float,
-                size: int) -> tuple[Fate, FaultSpec | None]:
+                size: int, count: bool = True) -> tuple[Fate, FaultSpec | None]:
         fate, corrupter = PASS, None
         for spec in self._faults:
             if not spec.window.contains(t) or not spec.target.matches(self.fleet, uav, kind):
                 continue
             f = spec.model.decide(Draw(self.seed, spec.id, name, seq), t, size)
-            fc = self._fault_counts.setdefault(spec.id, Counter())
-            fc["matched"] += 1
+            fc = self._fault_counts.setdefault(spec.id, Counter()) if count else Counter()
+            fc["seen"] += 1
+            self._fault_dirty |= count
             if f.intact:
                 continue
             for what, hit in (("dropped", f.drop), ("delayed", f.delay > 0), ("duplicated", f.copies > 1),
@@ -203,10 +243,11 @@ class ChaosTransport:
         return fate, corrupter
 
     def _apply(self, fate: Fate, corrupter: FaultSpec | None, key: str, payload: bytes, name: str, uav: int,
-               kind: str, seq: int, step: int, c: Counter[str]) -> None:
+               kind: str, seq: int, step: int, c: Counter[str], note: bool = True) -> None:
         if fate.drop:
             c["dropped"] += 1
-            self._note(key, uav, kind, seq, step, "dropped")
+            if note:
+                self._note(key, uav, kind, seq, step, "dropped")
             return
         if fate.corrupt and isinstance(corrupter, FaultSpec) and isinstance(corrupter.model, Corrupt):
             m = corrupter.model
@@ -221,7 +262,9 @@ class ChaosTransport:
             c["delayed"] += 1
             if fate.reordered:
                 c["reordered"] += 1
-        if fate.corrupt:
+        if not note:
+            pass
+        elif fate.corrupt:
             self._note(key, uav, kind, seq, step, "corrupted")
         elif delay > 0:
             self._note(key, uav, kind, seq, step, "delayed", step + int(delay) if self.mode == "lockstep" else -1)
@@ -338,13 +381,15 @@ class ChaosTransport:
                 # ticks run ahead of the sender (the clock's window): they move the link's notion of
                 # time for runtime commands, but delayed messages wait for the sender's own steps
                 self._tick_horizon = max(self._tick_horizon, tick.step0 + tick.n - 1)
-        if tick.stop:
+        if tick.stop:  # what the release changed, before the service's final chunks
             _quietly(self.publish_stats)
 
     def _release_loop(self) -> None:
         with self._cond:
             while not self._closed:
                 now = self.clock()
+                if self._dirty and time.monotonic() - self._last_report >= REPORT_EVERY_S:
+                    _quietly(self.publish_stats)  # realtime: the counters as they go, a few times a second
                 while self._pending and self._pending[0][0] <= now:
                     _, _, key, payload, copies = heapq.heappop(self._pending)
                     _quietly(self._send, key, payload, copies)
@@ -403,6 +448,16 @@ class ChaosTransport:
                     raise ChaosError(f"no fault with id {', '.join(unknown)} (the others were cleared)", "ids")
             self._commands.append(cmd.id)
             return applied_from, late
+
+
+def _report_keys(fleet: str) -> frozenset[str]:
+    """Harness keys whose put marks the sender's progress for the launcher (the cloud's progress
+    and record, an edge's ack, flight log and summary): a link reports its counters before them."""
+    return frozenset({harness.progress_key(fleet), harness.cloud_record_key(fleet)})
+
+
+def _is_edge_report_key(key: str) -> bool:
+    return key.endswith(("/ack", "/log", "/summary")) and "/sim/edge/" in key
 
 
 def _seq_step(payload: bytes, uav: int, kind: str) -> tuple[int | None, int]:

@@ -45,6 +45,7 @@ log = logging.getLogger("neurotwin.cloud")
 RECORD_CHUNK_STEPS = 250  # cloud-record chunk size (harness traffic, sent to the recorder), at most
 WAIT_S = 10.0  # longest wait for telemetry a tick names (then the twin runs on without it)
 CACHE_TICKS = 16  # ticks whose output is kept for re-sending
+GONE_GRACE_S = 2.0  # how long a tick waits for telemetry of a UAV whose token is gone, before giving it up
 
 
 class CloudService(ServiceShell):
@@ -59,6 +60,7 @@ class CloudService(ServiceShell):
         self.core = CloudCore(scenario)
         self._states: dict[int, dict[int, StateBatch]] = {}  # uav -> seq -> batch (recent only)
         self._alive: set[int] = set()
+        self._given_up: set[int] = set()  # gone UAVs whose telemetry is no longer waited for (`_have`)
         self._record: list[tuple] = []  # batches not yet sent to the recorder
         # a chunk of the record stays well under the wire's 1 MiB payload limit (4 arrays of 3 floats per UAV)
         self._chunk_steps = max(1, min(RECORD_CHUNK_STEPS, (512 * 1024) // (scenario.n_uavs * (4 * 3 * 8 + 1 + 4))))
@@ -109,6 +111,8 @@ class CloudService(ServiceShell):
             return
         with self._cond:
             (self._alive.add if alive else self._alive.discard)(uav)
+            if alive:
+                self._given_up.discard(uav)
             self._notify_if_ready()
         self._pump()
 
@@ -123,9 +127,21 @@ class CloudService(ServiceShell):
             self._pump()
 
     def _have(self, uav: int, seq: int) -> bool:
-        """The telemetry ``seq`` of ``uav`` is here, or its fate note, or the UAV is gone."""
+        """The telemetry ``seq`` of ``uav`` is here, or its fate note, or the UAV is given up (gone,
+        and waited for `GONE_GRACE_S` since: a token that vanishes and comes back -- a router
+        restart, a cloud that has not seen the token yet -- must not decide the run)."""
         return (seq < 0 or seq in self._states.get(uav, {}) or (uav, seq) in self._state_fates
-                or uav not in self._alive)
+                or uav in self._given_up)
+
+    def _give_up_gone(self, need: Mapping[int, int], since: dict[int, float]) -> None:
+        """Give up the UAVs of ``need`` that are gone and were waited for `GONE_GRACE_S` (``since``:
+        when this wait first found each gone). Call with ``_cond`` held."""
+        now = time.monotonic()
+        for u, s in need.items():
+            if u in self._alive or u in self._given_up or self._have(u, s):
+                since.pop(u, None)
+            elif now - since.setdefault(u, now) >= GONE_GRACE_S:
+                self._given_up.add(u)
 
     def _ready(self, tick: protocol.Tick) -> bool:
         """Whether `handle_tick` would not wait: all the telemetry the tick names is here (call with
@@ -165,12 +181,16 @@ class CloudService(ServiceShell):
         deadline = time.monotonic() + WAIT_S
         with self._cond:
             self._need = tick.need_states
-            while not all(self._have(u, s) for u, s in tick.need_states.items()):
+            gone_since: dict[int, float] = {}
+            while True:
+                self._give_up_gone(tick.need_states, gone_since)
+                if all(self._have(u, s) for u, s in tick.need_states.items()):
+                    break
                 left = deadline - time.monotonic()
                 if left <= 0:
                     log.warning("tick %d: telemetry missing, twins run on", tick.seq)
                     break
-                self._cond.wait(min(left, 0.5))
+                self._cond.wait(min(left, 0.5, GONE_GRACE_S / 4))
             self._need = None
             noted = {u for u, s in tick.need_states.items() if (u, s) in self._state_fates}
             # telemetry the chaos layer delayed or corrupted is not used even if it is here (its arrival
@@ -227,12 +247,14 @@ class CloudService(ServiceShell):
                 self._put(key, payload)
             if j == (0 if early else n - 1):
                 self._publish_edge_manifests(tick, members, ref_steps, early)
+        self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent, ref_bytes))
+        # no tick queued after this one: the clock may be holding the next ones back to apply a
+        # process fault here (`deploy.fault_barrier`), so the record goes out before our manifest
+        if sum(r[2] for r in self._record) >= self._chunk_steps or not self._pending:
+            self.flush_record()
         # the whole manifest (and the clock's progress) only now: no edge waits for it, so it stays
         # off the critical path (the references -> edges) of a fixed-schedule batch
         self._publish_whole_manifest(tick, ref_steps)
-        self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent, ref_bytes))
-        if sum(r[2] for r in self._record) >= self._chunk_steps:
-            self.flush_record()
 
     def _publish_edge_manifests(self, tick: protocol.Tick, members: set[int], ref_steps: dict[int, list[int]],
                                 early: bool) -> None:

@@ -55,6 +55,7 @@ from common.protocol import DecodeStats
 from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario, dumps
 from common.transport import ZenohTransport, free_loopback_port
+from deploy.fault_barrier import barrier_index, barrier_reached, process_tokens, settle
 from deploy.sim import LinkCounters, SimResult
 from deploy.zygote import ForkedProcess, Zygote, ZygoteError, batch_scheduling, die_with_parent
 
@@ -220,12 +221,15 @@ class FleetRecorder:
         self.cond = threading.Condition()
         self.edge_done: dict[int, int] = dict.fromkeys(range(1, n + 1), -1)  # uav -> last tick it finished
         self.cloud_done = -1  # the last tick every edge the cloud waited for had finished
+        self.cloud_tick = -1  # the last tick the cloud finished (its manifest of that tick)
         self.wake_at = -1  # a manifest wakes the waiting clock once cloud_done reaches this
         self.alive_changes = 0  # liveliness events seen (the clock looks for dead processes on a change)
         self.alive_before_router: set[str] = set()
-        self.chaos_stats: dict[str, Any] = {}  # role -> chaos.commands.ChaosStats
+        self.chaos_stats: dict[tuple[str, str], Any] = {}  # (role, incarnation) -> newest chaos.commands.ChaosStats
         self.log_steps: dict[int, int] = {i: 0 for i in range(1, n + 1)}  # steps of flight log received
         self.cloud_steps = 0  # steps of cloud record received
+        self.cloud_last = 0  # the end step of the newest cloud-record chunk
+        self.log_last: dict[int, int] = {i: 0 for i in range(1, n + 1)}  # the end step of each edge's newest chunk
         self.summaries: dict[int, harness.EdgeSummary] = {}
         self.alive: set[str] = set()
         self._cloud_key = protocol.cloud_alive_key(fleet)
@@ -252,10 +256,11 @@ class FleetRecorder:
     def _on_manifest(self, key: str, payload: bytes) -> None:
         """The cloud's manifest of tick ``j``: it had the telemetry of ``j-1`` it waited for."""
         m = self.stats.decode(harness.decode_manifest, payload)
-        if m is not None and m.tick_seq - 1 > self.cloud_done:
+        if m is not None and m.tick_seq > self.cloud_tick:
             with self.cond:
-                self.cloud_done = m.tick_seq - 1
-                if self.cloud_done >= self.wake_at:  # else the clock is not waiting for this one
+                self.cloud_tick = m.tick_seq
+                self.cloud_done = max(self.cloud_done, m.tick_seq - 1)
+                if self.cloud_tick >= self.wake_at:  # else the clock is not waiting for this one
                     self.cond.notify_all()
 
     def _on_ack(self, key: str, payload: bytes) -> None:
@@ -294,6 +299,7 @@ class FleetRecorder:
             self.counters.state_msgs[i] += chunk.tele_msgs  # edge -> cloud traffic, counted where it was sent
             self.counters.state_bytes[i] += chunk.tele_bytes
             self.log_steps[b.uav] += n
+            self.log_last[b.uav] = max(self.log_last[b.uav], k0 + n)
             self.edge_done[b.uav] = max(self.edge_done[b.uav], chunk.tick_seq)
             self.cond.notify_all()
 
@@ -312,6 +318,7 @@ class FleetRecorder:
                 self.counters.ref_msgs += (c.ref_bytes > 0).sum(axis=0)
                 self.counters.ref_bytes += c.ref_bytes.sum(axis=0, dtype=np.int64)
             self.cloud_steps += n
+            self.cloud_last = max(self.cloud_last, k0 + n)
             self.cond.notify_all()
 
     def _on_chaos_stats(self, key: str, payload: bytes) -> None:
@@ -319,8 +326,10 @@ class FleetRecorder:
 
         stats = self.stats.decode(decode_stats, payload)
         if stats is not None:
-            with self.cond:
-                self.chaos_stats[stats.role] = stats
+            with self.cond:  # cumulative reports: the newest of each link incarnation counts
+                old = self.chaos_stats.get((stats.role, stats.incarnation))
+                if old is None or stats.seq >= old.seq:
+                    self.chaos_stats[(stats.role, stats.incarnation)] = stats
                 self.cond.notify_all()
 
     def _on_summary(self, key: str, payload: bytes) -> None:
@@ -388,16 +397,6 @@ def _members(rec: FleetRecorder, fleet: str, ids: list[int]) -> tuple[list[int],
         alive, epoch = set(rec.alive), rec.cloud_epoch
     return ([u for u in ids if protocol.uav_alive_key(fleet, u) in alive], protocol.cloud_alive_key(fleet) in alive,
             epoch)
-
-
-def _tokens_of(target: str, fleet: str, ids: list[int], rec: FleetRecorder) -> set[str]:
-    """Liveliness tokens that show ``target`` is back (the router: every token alive before)."""
-    if target == "cloud":
-        return {protocol.cloud_alive_key(fleet)}
-    if target == "router":
-        with rec.cond:
-            return set(rec.alive_before_router) or {protocol.cloud_alive_key(fleet)}
-    return {protocol.uav_alive_key(fleet, int(target.split(":", 1)[1]))}
 
 
 def run_fleet(
@@ -516,11 +515,13 @@ def run_fleet(
             for j, (k0, n) in enumerate(batches):
                 # ticks run ahead of the fleet by a window, a bundle at a time: the services' explicit
                 # waits (the cloud on the telemetry a tick names, an edge on its references) keep the
-                # run deterministic, and the clock is off the critical path
-                if len(members_of) < len(batches) and len(ticks) < j + TICK_WINDOW:
+                # run deterministic, and the clock is off the critical path. Never past the batch a
+                # process fault is due after (`deploy.fault_barrier`): it happens between two ticks
+                limit = barrier_index(batches, faults[0].step) + 1 if faults else len(batches)
+                if len(members_of) < limit and len(ticks) < j + TICK_WINDOW:
                     first = len(ticks)
                     members, cloud_up, epoch = _members(rec, fleet, ids)  # one liveliness view per bundle
-                    while len(ticks) < min(len(batches), first + TICK_BUNDLE):
+                    while len(ticks) < min(limit, first + TICK_BUNDLE):
                         seq = len(ticks)
                         s0, sn = batches[seq]
                         before = set(members_of[seq - 1]) if seq > 0 else set()
@@ -528,7 +529,7 @@ def run_fleet(
                         ticks.append(protocol.Tick(seq=seq, step0=s0, n=sn, need_states=need, active=tuple(members),
                                                    cloud_up=cloud_up, cloud_epoch=epoch))
                         members_of.append(members)
-                    if len(ticks) == len(batches):  # the stop tick goes with the last bundle: the last
+                    if len(ticks) == len(batches) and not faults:  # the stop tick goes with the last bundle: the last
                         # batch is done when the edges' final flight-log chunks say so
                         ticks.append(protocol.Tick(seq=len(batches), step0=scenario.steps, n=0, stop=True))
                         procs.stopping = True  # from here on a service exits 0 by itself
@@ -540,12 +541,14 @@ def run_fleet(
                 # this thread; with it and the progress key, the launcher's CPU during flock6
                 # stepping fell from 450-860 to 250-290 us a batch.
                 unconfirmed.append(j)
-                issue_next = len(members_of) < len(batches) and len(ticks) < j + 1 + TICK_WINDOW
-                fault_due = bool(faults) and faults[0].step <= k0 + n
+                fault_due = bool(faults) and barrier_index(batches, faults[0].step) == j
+                issue_next = len(members_of) < limit and len(ticks) < j + 1 + TICK_WINDOW
                 if not (issue_next or fault_due or j == len(batches) - 1 or j % TICK_BUNDLE == 0):
                     continue
 
-                def done(j: int = j) -> bool:
+                def done(j: int = j, barrier: bool = fault_due) -> bool:
+                    if barrier:  # every service finished tick j (and no tick after it is out)
+                        return barrier_reached(rec, fleet, j, members_of[j], ticks[j].cloud_up)
                     if rec.cloud_done >= j:  # the cloud had every telemetry of tick j it waited for
                         return True
                     with rec.cond:
@@ -571,19 +574,30 @@ def run_fleet(
                         recorder.steps_done = sum(batches[c])
                         on_batch(recorder.steps_done, recorder)
                 recorder.steps_done = k0 + n
-                while faults and faults[0].step <= k0 + n:
+                while fault_due and faults and barrier_index(batches, faults[0].step) == j:
                     fault = faults.pop(0)
-                    applied.append(apply_process_fault(procs, argv, hosts, fault, k0 + n))
-                    if fault.action in ("restart", "resume"):
-                        # in lockstep a restart takes no simulated time: wait until it is back
-                        back = _tokens_of(fault.target, fleet, ids, rec)
-                        recorder.wait(lambda back=back: back <= rec.alive, START_TIMEOUT_S, procs,
-                                      f"{fault.target} to come back after {fault.action}")
+
+                    def wait(ready: Callable[[], bool], timeout_s: float, what: str) -> None:
+                        recorder.wait(ready, timeout_s, procs, what)
+
+                    def gone(fault: ProcessFault = fault, wait=wait) -> None:
+                        # the launcher's view shows the fault before any later tick (which carries it)
+                        settle(wait, rec, process_tokens(fault.target, hosts, fleet, rec), True, STEP_TIMEOUT_S,
+                               fault.target)
+
+                    applied.append(apply_process_fault(procs, argv, hosts, fault, k0 + n, between=gone))
+                    if fault.action in ("kill", "pause"):
+                        gone()
+                    else:  # in lockstep a restart takes no simulated time: wait until it is back
+                        settle(wait, rec, process_tokens(fault.target, hosts, fleet, rec), False, START_TIMEOUT_S,
+                               f"{fault.target} after {fault.action}")
                     if fault.target == "router" and fault.action == "restart":
                         send_ticks(j + 1)
                 if on_batch is not None:
                     on_batch(k0 + n, recorder)
         procs.stopping = True
+        if not realtime and not ticks[-1].stop:  # a process fault after the last batch held it back
+            ticks.append(protocol.Tick(seq=len(batches), step0=scenario.steps, n=0, stop=True))
         if not realtime and applied:  # again, for a service (re)started after it went out
             transport.put(protocol.tick_key(fleet), ticks[-1].encode())
         steps = scenario.steps
@@ -595,9 +609,11 @@ def run_fleet(
         procs.check()
         # the flight records: complete, or (after faults) as complete as they will get; a death seen
         # meanwhile is still an error (only the timeout is not)
-        try:
-            recorder.wait(lambda: rec.cloud_steps >= steps and all(rec.log_steps[u] >= steps for u in final_members),
-                          1.0 if applied else STEP_TIMEOUT_S, procs, "the flight records")
+        cloud_at_end = protocol.cloud_alive_key(fleet) in rec.alive
+        try:  # the final chunks of every service alive at the end (a link's counters come before them)
+            recorder.wait(lambda: (rec.cloud_last >= steps or not cloud_at_end)
+                          and all(rec.log_last[u] >= steps for u in final_members),
+                          STEP_TIMEOUT_S, procs, "the flight records")
         except FleetError as exc:
             if "timed out" not in str(exc):
                 raise
@@ -609,7 +625,7 @@ def run_fleet(
                         ", ".join(f"uav {u} logged {n}/{steps} steps" for u, n in short.items()),
                         f"{', ' if short else ''}cloud {rec.cloud_steps}/{steps} steps" if cloud_short else "")
         t_step = time.perf_counter() - t1
-        with contextlib.suppress(FleetError):  # the links' counters come with the stop tick
+        with contextlib.suppress(FleetError):  # the links' counters come before those final chunks
             recorder.wait(lambda: len(rec.chaos_stats) >= 1 + len(ids) or applied, 1.0, procs, "chaos counters")
         alive_at_end = {p.name: p.popen.poll() is None or p.popen.returncode == 0 for p in _newest(procs)}
     finally:
@@ -635,11 +651,15 @@ def run_fleet(
         timings={"startup_s": t_start, "stepping_s": t_step, "rejected": recorder.stats.rejected_total,
                  "edge_rejected": sum(s.rejected for s in sums), "process_faults": applied,
                  "alive_at_end": alive_at_end,
-                 "chaos_stats": [recorder.chaos_stats[r].__dict__ | {"links": {k: dict(v) for k, v in
-                                 recorder.chaos_stats[r].links.items()}, "faults": {k: dict(v) for k, v in
-                                 recorder.chaos_stats[r].faults.items()}, "commands": list(
-                                 recorder.chaos_stats[r].commands)} for r in sorted(recorder.chaos_stats)]},
+                 "chaos_stats": [_stats_dict(recorder.chaos_stats[r]) for r in sorted(recorder.chaos_stats)]},
     )
+
+
+def _stats_dict(s: Any) -> dict[str, Any]:
+    """A `chaos.commands.ChaosStats` as plain data (its incarnation left out: it names a process, not
+    what it did)."""
+    return {"role": s.role, "links": {k: dict(v) for k, v in s.links.items()},
+            "faults": {k: dict(v) for k, v in s.faults.items()}, "commands": list(s.commands)}
 
 
 def _run_realtime(transport: ZenohTransport, rec: FleetRecorder, procs: ProcessGroup, argv: dict[str, list[str]],
@@ -667,8 +687,9 @@ def _run_realtime(transport: ZenohTransport, rec: FleetRecorder, procs: ProcessG
 
 
 def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], hosts: dict[str, str], fault: ProcessFault,
-                        step: int) -> dict:
-    """Apply one process fault now (to the process hosting the target); returns what was done."""
+                        step: int, between: Callable[[], None] | None = None) -> dict:
+    """Apply one process fault now (to the process hosting the target); returns what was done.
+    ``between``: called in a restart after the kill, before the start (lockstep: until it is seen gone)."""
     name = hosts.get(fault.target)
     if name is None or name not in argv:
         raise FleetError(f"process fault on unknown target {fault.target!r} (known: {', '.join(sorted(hosts))})")
@@ -693,6 +714,8 @@ def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], hosts: 
     elif fault.action not in ("kill", "pause", "resume", "restart"):
         raise FleetError(f"unknown process fault action {fault.action!r}")
     if fault.action == "restart":
+        if between is not None and alive:
+            between()
         procs.start(name, argv[name])
     return {"step": step, "planned_step": fault.step, "action": fault.action, "target": fault.target,
             "t_s": time.time(), "was_alive": alive}

@@ -56,6 +56,7 @@ class CheckpointWriter:
         self._cond = threading.Condition()
         self._waiting: dict[str, np.ndarray] | None = None
         self._closed = False
+        self._writing = False
         self.written = 0
         self._thread = threading.Thread(target=self._run, name=f"checkpoint-{self.path.stem}", daemon=True)
         self._thread.start()
@@ -63,7 +64,7 @@ class CheckpointWriter:
     def submit(self, arrays: dict[str, np.ndarray]) -> None:
         with self._cond:
             self._waiting = arrays
-            self._cond.notify()
+            self._cond.notify_all()
 
     def _run(self) -> None:
         while True:
@@ -73,17 +74,28 @@ class CheckpointWriter:
                 arrays, self._waiting = self._waiting, None
                 if arrays is None:
                     return
+                self._writing = True
             try:
                 write_snapshot(self.path, arrays)
                 self.written += 1
             except OSError as e:  # a full disk must not stop the UAV: log, keep the older checkpoint
                 log.error("checkpoint %s not written: %s", self.path, e)
+            finally:
+                with self._cond:
+                    self._writing = False
+                    self._cond.notify_all()
+
+    def flush(self, timeout_s: float = 10.0) -> None:
+        """Wait until every submitted snapshot is written (or skipped for a newer one)."""
+        with self._cond:
+            self._cond.wait_for(lambda: (self._waiting is None and not self._writing) or not self._thread.is_alive(),
+                                timeout_s)
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Write the waiting snapshot, if any, and stop the thread."""
         with self._cond:
             self._closed = True
-            self._cond.notify()
+            self._cond.notify_all()
         self._thread.join(timeout_s)
 
 
