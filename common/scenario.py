@@ -55,12 +55,57 @@ class Start:
     min_spacing: float = 0.0
 
 
+OBSTACLE_SHAPES = ("sphere", "cylinder", "box")
+
+
 @dataclass(frozen=True)
 class Obstacle:
-    """A static spherical obstacle (centre, radius in m)."""
+    """A static obstacle, in m: a ``sphere`` (``center``, ``radius``), a vertical ``cylinder`` (a
+    pillar from the floor to the ceiling: ``center`` x, y and ``radius``; its z is ignored) or an
+    axis-aligned ``box`` (corners ``lo``, ``hi``). Distances to its surface: `common.geometry`."""
 
-    center: tuple[float, float, float]
-    radius: float
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: float = 0.0
+    shape: str = "sphere"
+    lo: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    hi: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def bounds(self, floor: float = 0.0, ceiling: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
+        """The axis-aligned box around the obstacle (a cylinder spans ``floor`` .. ``ceiling``)."""
+        if self.shape == "box":
+            return np.array(self.lo), np.array(self.hi)
+        c, r = np.array(self.center), self.radius
+        lo, hi = c - r, c + r
+        if self.shape == "cylinder":
+            lo[2], hi[2] = floor, ceiling
+        return lo, hi
+
+
+@dataclass(frozen=True)
+class Room:
+    """The flight volume, a hard boundary: the floor at ``lo[2]``, walls at ``lo``/``hi`` in x and y,
+    the ceiling at ``hi[2]`` (``inf``: no ceiling). UAVs keep clear of every face (geofence)."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    @property
+    def floor(self) -> float:
+        return self.lo[2]
+
+    @property
+    def ceiling(self) -> float:
+        return self.hi[2]
+
+
+#: Envelope defaults of a small indoor quadrotor. u_max: PX4's multicopter position controller
+#: caps horizontal acceleration at MPC_ACC_HOR_MAX = 5 m/s^2 by default (its indoor-friendly
+#: default; a Crazyflie 2.x's thrust-to-weight of ~1.9 allows ~1.6 g, so 5 m/s^2 keeps a margin for
+#: attitude control). v_max: 2 m/s, between Bitcraze's Crazyflie position-controller default of
+#: 1 m/s and PX4's 12 m/s (MPC_XY_VEL_MAX); indoors, with r_s of 0.5-1 m, a UAV at 2 m/s stops
+#: within v^2 / (2 u_max) = 0.4 m. Both can be set per scenario ([control] u_max, v_max).
+DEFAULT_U_MAX = 5.0
+DEFAULT_V_MAX = 2.0
 
 
 @dataclass(frozen=True)
@@ -75,7 +120,9 @@ class Control:
     kc2: float
     fov_deg: float
     obstacle_step_m: float = 0.05  # Table 2's "scaler": step of the avoidance waypoint search
-    u_max: float = 0.0  # optional saturation of |u| (0 = none, as in the paper)
+    # the physical envelope (DEFAULT_U_MAX / DEFAULT_V_MAX below): |u| and |v| limits of every UAV
+    u_max: float = 0.0
+    v_max: float = 0.0
     # eq. 9 profile: "shifted" (default) vanishes at r_d; "literal" as printed (cloud_service/control.py)
     collision_profile: str = "shifted"
     obstacle_repulsion: bool = True  # our eq. 8-9 safety term against obstacle surfaces (control.py)
@@ -160,6 +207,7 @@ class Scenario:
     start: Start
     control: Control
     snn: SNN
+    room: Room
     flock: Flock = field(default_factory=Flock)
     obstacles: tuple[Obstacle, ...] = ()
     lloyd: Lloyd = field(default_factory=Lloyd)
@@ -271,7 +319,10 @@ def to_dict(scenario: Scenario) -> dict[str, Any]:
     """The scenario as plain TOML-compatible data (inverse of `from_dict`)."""
     out = dataclasses.asdict(scenario)
     out.pop("source_text", None)
-    out["obstacles"] = [dataclasses.asdict(o) for o in scenario.obstacles]
+    out["obstacles"] = [_obstacle_dict(o) for o in scenario.obstacles]
+    if math.isinf(scenario.room.ceiling):  # TOML has no inf: no ceiling is said with ceiling = false
+        hi = out["room"]["hi"]
+        out["room"] = {"lo": out["room"]["lo"], "hi": [hi[0], hi[1], scenario.room.floor + 1.0], "ceiling": False}
     if scenario.start.kind == "explicit":
         out["start"] = {"kind": "explicit", "positions": out["start"]["positions"]}
     else:
@@ -279,6 +330,14 @@ def to_dict(scenario: Scenario) -> dict[str, Any]:
     if math.isinf(scenario.flock.start_s):
         out["flock"]["start_s"] = "never"
     return _lists(out)
+
+
+def _obstacle_dict(o: Obstacle) -> dict[str, Any]:
+    if o.shape == "box":
+        return {"shape": "box", "lo": list(o.lo), "hi": list(o.hi)}
+    if o.shape == "cylinder":
+        return {"shape": "cylinder", "center": [o.center[0], o.center[1]], "radius": o.radius}
+    return {"shape": "sphere", "center": list(o.center), "radius": o.radius}
 
 
 def dumps(scenario: Scenario) -> str:
@@ -463,7 +522,8 @@ def _build(r: _Reader) -> Scenario:
         kc1=rc.number("kc1", ge=0), kc2=rc.number("kc2", ge=0),
         fov_deg=rc.number("fov_deg", gt=0, le=180),
         obstacle_step_m=rc.number("obstacle_step_m", 0.05, gt=0),
-        u_max=rc.number("u_max", 0.0, ge=0),
+        u_max=rc.number("u_max", DEFAULT_U_MAX, gt=0),
+        v_max=rc.number("v_max", DEFAULT_V_MAX, gt=0),
         collision_profile=rc.string("collision_profile", "shifted", choices=("literal", "shifted")),
         obstacle_repulsion=rc.boolean("obstacle_repulsion", True),
     )
@@ -491,11 +551,7 @@ def _build(r: _Reader) -> Scenario:
     raw_obstacles = r.raw("obstacles", [])
     if not isinstance(raw_obstacles, list):
         raise ScenarioError("obstacles: must be an array of tables ([[obstacles]])")
-    obstacles = []
-    for i, item in enumerate(raw_obstacles):
-        ro = _Reader(item, f"obstacles[{i}]")
-        obstacles.append(Obstacle(center=ro.vec3("center"), radius=ro.number("radius", gt=0)))
-        ro.done()
+    obstacles = tuple(_obstacle(_Reader(item, f"obstacles[{i}]")) for i, item in enumerate(raw_obstacles))
 
     rl = r.sub("lloyd")
     lloyd = Lloyd(
@@ -528,10 +584,117 @@ def _build(r: _Reader) -> Scenario:
     failsafe = Failsafe(silence_s=rfs.number("silence_s", 2.0, gt=0), kv_hold=rfs.number("kv_hold", 2.0, gt=0))
     rfs.done()
 
+    flock_speed = math.sqrt(sum(x * x for x in flock.velocity))
+    if math.isfinite(flock.start_s) and flock_speed >= control.v_max:
+        raise ScenarioError(f"flock.velocity: speed {flock_speed:g} m/s must be < control.v_max ({control.v_max:g})")
+    room = _room(r) if r.has("room") else None
     r.done()
     scenario = Scenario(name=name, description=description, seed=seed, n_uavs=n_uavs, duration_s=duration_s,
-                        dt=dt, region=region, start=start, control=control, snn=snn, flock=flock,
-                        obstacles=tuple(obstacles), lloyd=lloyd, schedule=schedule, twin=twin, failsafe=failsafe)
+                        dt=dt, region=region, start=start, control=control, snn=snn,
+                        room=room or default_room(region, flock, duration_s, start, obstacles, control),
+                        flock=flock, obstacles=obstacles, lloyd=lloyd, schedule=schedule, twin=twin,
+                        failsafe=failsafe)
     if scenario.steps < 1:
         raise ScenarioError("duration_s: shorter than one step")
+    _check_layout(scenario)
     return scenario
+
+
+def _obstacle(ro: _Reader) -> Obstacle:
+    shape = ro.string("shape", "sphere", choices=OBSTACLE_SHAPES)
+    if shape == "box":
+        ob = Obstacle(shape=shape, lo=ro.vec3("lo"), hi=ro.vec3("hi"))
+        for i, axis in enumerate("xyz"):
+            if ob.hi[i] <= ob.lo[i]:
+                raise ScenarioError(f"{ro.path}: hi.{axis} must be > lo.{axis} (got {ob.lo[i]} .. {ob.hi[i]})")
+    else:
+        raw = ro.raw("center")
+        if shape == "cylinder" and isinstance(raw, list) and len(raw) == 2:
+            raw = [*raw, 0.0]  # a pillar's centre may be given as [x, y]
+        center = _vec3(raw, f"{ro.path}.center")
+        ob = Obstacle(shape=shape, center=(center[0], center[1], 0.0) if shape == "cylinder" else center,
+                      radius=ro.number("radius", gt=0))
+    ro.done()
+    return ob
+
+
+def surface_range(control: Control) -> float:
+    """How far from a surface (obstacle, wall, floor, ceiling) its spring-damper acts:
+    r_o = r_s + (r_d - r_s) / 2 (cloud_service/control.py)."""
+    return control.r_s + 0.5 * (control.r_d - control.r_s)
+
+
+def _room(r: _Reader) -> Room:
+    rr = r.sub("room")
+    lo, hi = rr.vec3("lo"), rr.vec3("hi")
+    ceiling = rr.boolean("ceiling", True)
+    rr.done()
+    room = Room(lo=lo, hi=(hi[0], hi[1], hi[2] if ceiling else math.inf))
+    for i, axis in enumerate("xyz"):
+        if not room.hi[i] > room.lo[i]:
+            raise ScenarioError(f"room: hi.{axis} must be > lo.{axis} (got {room.lo[i]} .. {room.hi[i]})")
+    return room
+
+
+def region_sweep(region: Region, flock: Flock, duration_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The box the CVT region covers over the run (it moves with the flock)."""
+    lo, hi = np.array(region.lo), np.array(region.hi)
+    if math.isfinite(flock.start_s) and duration_s > flock.start_s:
+        shift = np.array(flock.velocity) * (duration_s - flock.start_s)
+        lo, hi = np.minimum(lo, lo + shift), np.maximum(hi, hi + shift)
+    return lo, hi
+
+
+def default_room(region: Region, flock: Flock, duration_s: float, start: Start, obstacles: tuple[Obstacle, ...],
+                 control: Control) -> Room:
+    """The room of a scenario without a [room] section: the floor at z = 0 (or below the lowest
+    pad, region or obstacle), no ceiling, and walls r_d beyond everything the run uses (the region
+    over the flock's motion, the start pads or box, the obstacles)."""
+    lo, hi = region_sweep(region, flock, duration_s)
+    pts = [lo, hi]
+    if start.kind == "explicit":
+        pts += [np.min(np.array(start.positions), axis=0), np.max(np.array(start.positions), axis=0)]
+    else:
+        pts += [np.array(start.lo), np.array(start.hi)]
+    for ob in obstacles:
+        pts += list(ob.bounds(0.0, 0.0))
+    allp = np.array(pts)
+    lo, hi = allp.min(axis=0) - control.r_d, allp.max(axis=0) + control.r_d
+    return Room(lo=(float(lo[0]), float(lo[1]), min(0.0, float(allp[:, 2].min()))),
+                hi=(float(hi[0]), float(hi[1]), math.inf))
+
+
+def _inside_room(room: Room, x: np.ndarray) -> bool:
+    return bool(np.all(x >= np.array(room.lo)) and np.all(x <= np.array(room.hi)))
+
+
+def _check_layout(sc: Scenario) -> None:
+    """Where things are: region and pads inside the room, obstacles in the room, no pad or
+    region inside an obstacle (one clear message each)."""
+    from common import geometry  # geometry imports this module's dataclasses
+
+    room = sc.room
+    lo, hi = region_sweep(sc.region, sc.flock, sc.duration_s)
+    if not (_inside_room(room, lo) and _inside_room(room, hi)):
+        raise ScenarioError(f"region: {sc.region.lo} .. {sc.region.hi} (over the run: {lo.tolist()} .. "
+                            f"{hi.tolist()}) must lie inside the room {room.lo} .. {room.hi}")
+    for i, ob in enumerate(sc.obstacles):
+        olo, ohi = ob.bounds(room.floor, room.ceiling)
+        if np.any(olo >= np.array(room.hi)) or np.any(ohi[:2] <= np.array(room.lo[:2])) or ohi[2] <= room.floor:
+            raise ScenarioError(f"obstacles[{i}]: a {ob.shape} outside the room {room.lo} .. {room.hi}")
+    if sc.start.kind == "explicit":
+        pads = np.array(sc.start.positions)
+        for i, pad in enumerate(pads):
+            if not _inside_room(room, pad):
+                raise ScenarioError(f"start.positions[{i}]: {tuple(pad.tolist())} is outside the room "
+                                    f"{room.lo} .. {room.hi} (in a wall, the floor or the ceiling)")
+        d = geometry.obstacle_distances(pads, sc.obstacles, room)
+        if d.size and d.min() <= 0:
+            i, k = np.unravel_index(int(d.argmin()), d.shape)
+            raise ScenarioError(f"start.positions[{i}]: {tuple(pads[i].tolist())} is inside obstacles[{k}]")
+    else:
+        for corner, name in ((np.array(sc.start.lo), "lo"), (np.array(sc.start.hi), "hi")):
+            if not _inside_room(room, corner):
+                raise ScenarioError(f"start.{name}: {tuple(corner.tolist())} is outside the room {room.lo} .. {room.hi}")
+    if sc.obstacles and geometry.free_fraction(sc.region, sc.obstacles, room, 0.0) == 0.0:
+        raise ScenarioError("region: lies entirely inside the obstacles; the CVT has no free space")
