@@ -72,7 +72,8 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from common.scenario import Control, Obstacle
+from common import geometry
+from common.scenario import Control, Obstacle, Room, surface_range
 
 #: Speed (m/s) below which the FOV looks along (target - p) instead of v (`flight_direction`).
 MIN_SPEED = 1e-3
@@ -267,20 +268,6 @@ def collision_avoidance(
     return _pair_sums(i, j, f, n)
 
 
-@functools.lru_cache(maxsize=64)
-def _obstacle_arrays_cached(obstacles: tuple[Obstacle, ...]) -> tuple[np.ndarray, np.ndarray]:
-    centers = np.array([o.center for o in obstacles], dtype=np.float64).reshape(-1, 3)
-    radii = np.array([o.radius for o in obstacles], dtype=np.float64)
-    centers.setflags(write=False)
-    radii.setflags(write=False)
-    return centers, radii
-
-
-def _obstacle_arrays(obstacles: Sequence[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
-    """(centres (K, 3), radii (K,)), read-only, cached per obstacle tuple."""
-    return _obstacle_arrays_cached(tuple(obstacles))
-
-
 def _norm_rows(x: np.ndarray) -> np.ndarray:
     """|x| along the last axis (the same values as ``np.linalg.norm(x, axis=-1)``, fewer calls)."""
     return np.sqrt(_sqnorm(x))
@@ -288,36 +275,6 @@ def _norm_rows(x: np.ndarray) -> np.ndarray:
 
 _HORIZONTAL = np.array([1.0, 1.0, 0.0])
 _HORIZONTAL.setflags(write=False)
-
-
-def _detect(rel: np.ndarray, dist: np.ndarray, radii: np.ndarray, heading: np.ndarray, r_d: float,
-            fov_deg: float) -> np.ndarray:
-    """Table 2's detection test from precomputed ``rel = c - p`` (n, K, 3) and ``dist = |rel|`` (n, K)."""
-    speed = _norm_rows(heading)
-    in_range = dist < radii[None, :] + r_d
-    dot = _dot_rows(rel, heading[:, None, :])
-    cos_fov = math.cos(math.radians(fov_deg))
-    # angle < fov  <=>  cos(angle) > cos(fov); written without division
-    in_fov = dot > cos_fov * dist * speed[:, None]
-    moving = (speed > MIN_SPEED)[:, None]
-    return in_range & in_fov & moving
-
-
-def detect_obstacles(
-    p: np.ndarray, v: np.ndarray, obstacles: Sequence[Obstacle], r_d: float, fov_deg: float
-) -> np.ndarray:
-    """Table 2's detection test: (n, K) bool, True where obstacle k is in UAV i's range and FOV.
-
-    Range: |p_i - c_k| < radius_k + r_d. FOV: the angle between v_i and c_k - p_i is < fov_deg
-    (``v`` with |v| <= ``MIN_SPEED`` detects nothing; `obstacle_waypoints` passes the
-    `flight_direction` here).
-    """
-    p, v = _as_array(p), _as_array(v)
-    centers, radii = _obstacle_arrays(obstacles)
-    if centers.shape[0] == 0:
-        return np.zeros((p.shape[0], 0), dtype=bool)
-    to_obs = centers[None, :, :] - p[:, None, :]  # (n, K, 3)
-    return _detect(to_obs, _norm_rows(to_obs), radii, v, r_d, fov_deg)
 
 
 def flight_direction(p: np.ndarray, v: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -331,42 +288,70 @@ def flight_direction(p: np.ndarray, v: np.ndarray, targets: np.ndarray) -> np.nd
     return np.where(slow[:, None], targets - p, v)
 
 
-def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, rel: np.ndarray, dist: np.ndarray,
-               radii: np.ndarray, control: Control) -> tuple[np.ndarray, np.ndarray]:
-    """`obstacle_waypoints` from precomputed ``rel = c - p`` and ``dist = |rel|`` (see there)."""
+def _seen(d: np.ndarray, normal: np.ndarray, heading: np.ndarray, r_d: float, fov_deg: float) -> np.ndarray:
+    """Table 2's test for surface distances ``d`` (...,) and outward normals (..., 3) seen from a
+    heading (..., 3): in range (d < r_d, i.e. |p - c| < radius + r_d for a sphere) and in the FOV
+    (the angle between the heading and the direction to the nearest surface point, -normal, is
+    below fov_deg); a heading slower than ``MIN_SPEED`` sees nothing."""
+    speed = _norm_rows(heading)
+    cos_fov = math.cos(math.radians(fov_deg))
+    # angle < fov  <=>  cos(angle) > cos(fov); written without division
+    return (d < r_d) & (-_dot_rows(normal, heading) > cos_fov * speed) & (speed > MIN_SPEED)
+
+
+def detect_obstacles(
+    p: np.ndarray, v: np.ndarray, obstacles: Sequence[Obstacle], r_d: float, fov_deg: float
+) -> np.ndarray:
+    """Table 2's detection test: (n, K) bool, True where obstacle k is in UAV i's range and FOV.
+
+    Range: the surface is closer than r_d (a sphere: |p_i - c_k| < radius_k + r_d). FOV: the
+    angle between v_i and the direction to the nearest surface point (a sphere: c_k - p_i) is
+    < fov_deg (``v`` with |v| <= ``MIN_SPEED`` detects nothing; `obstacle_waypoints` passes the
+    `flight_direction` here)."""
+    p, v = _as_array(p), _as_array(v)
+    if not obstacles:
+        return np.zeros((p.shape[0], 0), dtype=bool)
+    d, normal = geometry.obstacle_surface(p, obstacles)
+    return _seen(d, normal, v[:, None, :], r_d, fov_deg)
+
+
+def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, d: np.ndarray, normal: np.ndarray,
+               obstacles: Sequence[Obstacle], control: Control) -> tuple[np.ndarray, np.ndarray]:
+    """`obstacle_waypoints` from precomputed surface distances ``d`` (n, K) and normals (n, K, 3)."""
     n = p.shape[0]
     heading = flight_direction(p, v, targets)
-    det = _detect(rel, dist, radii, heading, control.r_d, control.fov_deg)
+    det = _seen(d, normal, heading[:, None, :], control.r_d, control.fov_deg)
     if not _ANY(det, axis=None):
         return targets, np.zeros(n, dtype=bool)
     ui, ok = np.nonzero(det)  # detected pairs
-    vu, rad = heading[ui], radii[ok]
-    # horizontal flight direction f and sideways direction s (away from the obstacle)
+    vu = heading[ui]
+    # horizontal flight direction f and sideways direction s (away from the obstacle's side)
     fh = vu * _HORIZONTAL
     fn = _norm_rows(fh)[:, None]
     f = np.where(fn > MIN_SPEED, fh / np.maximum(fn, _EPS), 0.0)
-    away = -rel[ui, ok] * _HORIZONTAL  # (p - c), horizontal
+    away = normal[ui, ok] * _HORIZONTAL
     away = away - _dot_rows(away, f)[:, None] * f
     an = _norm_rows(away)[:, None]
     right = f[:, [1, 0, 2]] * np.array([1.0, -1.0, 0.0])  # f x e_z = (f_y, -f_x, 0)
     right[_norm_rows(right) < 0.5] = (0.0, -1.0, 0.0)  # no flight direction: -y
     s = np.where(an > 1e-9, away / np.maximum(an, _EPS), right)
     step = control.obstacle_step_m
-    k_max = int(math.ceil(2.0 * (float(radii.max()) + control.r_d) / step)) + 1
-    k = np.arange(1, k_max + 1, dtype=np.float64)
     disp_dir = step * (s - f)  # (m, 3)
-    # candidate waypoints w = p + k disp_dir; c - w = rel - k disp_dir
-    to_obs = rel[ui, ok][:, None, :] - k[None, :, None] * disp_dir[:, None, :]  # (m, K, 3)
-    dist_w = _norm_rows(to_obs)
-    speed = _norm_rows(vu)
-    dot = _dot_rows(to_obs, vu[:, None, :])
-    cos_fov = math.cos(math.radians(control.fov_deg))
-    still = (dist_w < (rad + control.r_d)[:, None]) & (dot > cos_fov * dist_w * speed[:, None])
-    free = ~still
-    first = np.where(free.any(axis=1), free.argmax(axis=1), k_max - 1)
-    disp = (first + 1.0)[:, None] * disp_dir
-    total = np.bincount(((3 * ui)[:, None] + np.arange(3)).ravel(), weights=disp.ravel(),
-                        minlength=3 * n).reshape(n, 3)
+    total = np.zeros((n, 3))
+    for k_ob in np.unique(ok):
+        rows = np.flatnonzero(ok == k_ob)
+        ob = obstacles[int(k_ob)]
+        lo, hi = ob.bounds(-math.inf, math.inf)
+        extent = float(np.max(np.minimum(hi - lo, 1e6)))
+        k_max = int(math.ceil(2.0 * (extent + control.r_d) / step)) + 1
+        kk = np.arange(1, k_max + 1, dtype=np.float64)
+        cand = p[ui[rows]][:, None, :] + kk[None, :, None] * disp_dir[rows][:, None, :]  # (m, K, 3)
+        dw, nw = geometry.surface(cand.reshape(-1, 3), ob)
+        still = _seen(dw.reshape(len(rows), k_max), nw.reshape(len(rows), k_max, 3), vu[rows][:, None, :],
+                      control.r_d, control.fov_deg)
+        free = ~still
+        first = np.where(free.any(axis=1), free.argmax(axis=1), k_max - 1)
+        np.add.at(total, ui[rows], (first + 1.0)[:, None] * disp_dir[rows])
     detected = det.any(axis=1)
     out = np.array(targets, dtype=np.float64, copy=True)
     out[detected] = p[detected] + total[detected]
@@ -380,48 +365,40 @@ def obstacle_waypoints(
     obstacles: Sequence[Obstacle],
     control: Control,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Table 2 in 3D: (targets to use (n, 3), detected (n,) bool).
+    """Table 2 in 3D for any obstacle shape: (targets to use (n, 3), detected (n,) bool).
 
     For every detected UAV/obstacle pair, a waypoint starts at the UAV's position and moves by
     ``control.obstacle_step_m`` per iteration backwards along the horizontal flight direction
     (Table 2's "reduce p_x") and by the same step sideways, horizontally away from the
-    obstacle's side (Table 2's "increase/reduce p_y"; a UAV exactly in line goes to its right, the
-    ELSE branch), z kept, until the waypoint no longer detects the obstacle (same velocity,
-    range and FOV test). All iterations are evaluated at once, bounded by
-    ``ceil(2 (radius + r_d) / step) + 1`` steps (enough to leave the detection range). A UAV that
-    detects several obstacles adds up the displacements (Table 2 applies them one after another).
-    Detected UAVs get the waypoint as target; the others keep ``targets``.
+    obstacle's side (Table 2's "increase/reduce p_y": along the horizontal part of the surface
+    normal; a UAV exactly in line, or above a box, goes to its right, the ELSE branch), z kept,
+    until the waypoint no longer detects the obstacle (same velocity, range and FOV test). All
+    iterations are evaluated at once, bounded by ``ceil(2 (extent + r_d) / step) + 1`` steps
+    (enough to leave the detection range). A UAV that detects several obstacles adds up the
+    displacements (Table 2 applies them one after another). Detected UAVs get the waypoint as
+    target; the others keep ``targets``.
     """
     p, v, targets = _as_array(p), _as_array(v), _as_array(targets)
     n = p.shape[0]
     if not obstacles:
         return np.array(targets, copy=True), np.zeros(n, dtype=bool)
-    centers, radii = _obstacle_arrays(obstacles)
-    rel = centers[None, :, :] - p[:, None, :]
-    out, det = _waypoints(p, v, targets, rel, _norm_rows(rel), radii, control)
+    d, normal = geometry.obstacle_surface(p, obstacles)
+    out, det = _waypoints(p, v, targets, d, normal, obstacles, control)
     return (np.array(out, copy=True) if out is targets else out), det
 
 
-def _repulsion(v: np.ndarray, rel: np.ndarray, dc: np.ndarray, radii: np.ndarray, control: Control) -> np.ndarray:
-    """`obstacle_repulsion` from precomputed ``rel = c - p`` and ``dc = |rel|`` (see there)."""
-    n = rel.shape[0]
-    d = dc - radii[None, :]
-    r_o = control.r_s + SAFETY_RANGE_FRACTION * (control.r_d - control.r_s)
+def _surface_push(v: np.ndarray, d: np.ndarray, normal: np.ndarray, control: Control) -> np.ndarray:
+    """Eq. 8-9 against surfaces: distances ``d`` (n, S), outward normals (n, S, 3) -> (n, 3)."""
+    n = d.shape[0]
+    r_o = surface_range(control)
     near = d < r_o
     if not _ANY(near, axis=None):
         return np.zeros((n, 3))
     ui, ok = np.nonzero(near)
-    rel_n, dc_n = rel[ui, ok], dc[ui, ok]
-    if _MIN(dc_n) > _EPS:
-        unit = rel_n / dc_n[:, None]
-    else:
-        unit = np.empty((ui.size, 3))
-        has_dir = dc_n > _EPS
-        unit[has_dir] = rel_n[has_dir] / dc_n[has_dir, None]
-        unit[~has_dir] = (1.0, 0.0, 0.0)
+    unit = normal[ui, ok]
     mag = _repulsion_magnitude(d[ui, ok], control.r_s, r_o, control.kc1, control.collision_profile)
-    closing = np.maximum(_dot_rows(v[ui], unit), 0.0)
-    f = -mag[:, None] * unit - control.kc2 * closing[:, None] * unit
+    closing = np.maximum(-_dot_rows(v[ui], unit), 0.0)
+    f = (mag + control.kc2 * closing)[:, None] * unit
     return np.bincount(((3 * ui)[:, None] + np.arange(3)).ravel(), weights=f.ravel(),
                        minlength=3 * n).reshape(n, 3)
 
@@ -432,21 +409,31 @@ def obstacle_repulsion(
     obstacles: Sequence[Obstacle],
     control: Control,
 ) -> np.ndarray:
-    """Our safety term: eq. 8-9 against the nearest obstacle surface point (n, 3).
+    """Our safety term: eq. 8-9 against the nearest point of each obstacle surface (n, 3).
 
-    For an obstacle whose surface is closer than ``r_o = r_s + SAFETY_RANGE_FRACTION (r_d - r_s)``
-    (distance d = |p - c| - radius), the nearest surface point acts as a static neighbour:
-    -kc1 p_c (eq. 9 with |p_ij| = d and r_o in place of r_d; same guard and profile as
-    `collision_avoidance`) plus the kc2 damper on the approaching part of the velocity only
-    (kc2 v_ij with v_j = 0 would also brake motion along the surface).
+    For an obstacle whose surface is closer than ``r_o = r_s + (r_d - r_s) / 2``
+    (`common.scenario.surface_range`; d the signed surface distance), the nearest surface point
+    acts as a static neighbour: kc1 / gap^2 along the outward normal (eq. 9 with |p_ij| = d and
+    r_o in place of r_d; same guard and profile as `collision_avoidance`, so a UAV inside an
+    obstacle is pushed out at the guard's maximum) plus the kc2 damper on the approaching part of
+    the velocity only (kc2 v_ij with v_j = 0 would also brake motion along the surface).
     """
     p, v = _as_array(p), _as_array(v)
-    n = p.shape[0]
     if not obstacles:
-        return np.zeros((n, 3))
-    centers, radii = _obstacle_arrays(obstacles)
-    rel = centers[None, :, :] - p[:, None, :]  # (n, K, 3) towards the centre
-    return _repulsion(v, rel, _norm_rows(rel), radii, control)
+        return np.zeros((p.shape[0], 3))
+    d, normal = geometry.obstacle_surface(p, obstacles)
+    return _surface_push(v, d, normal, control)
+
+
+def wall_repulsion(p: np.ndarray, v: np.ndarray, room: Room, control: Control) -> np.ndarray:
+    """The geofence: `obstacle_repulsion`'s spring-damper against each face of the room (walls,
+    floor, ceiling), with the face's inward normal; (n, 3), zero for UAVs farther than r_o from
+    every face."""
+    p, v = _as_array(p), _as_array(v)
+    d = geometry.face_distances(p, room)
+    if not _ANY(d < surface_range(control), axis=None):
+        return np.zeros((p.shape[0], 3))
+    return _surface_push(v, d, np.broadcast_to(geometry.FACE_NORMALS, (p.shape[0], 6, 3)), control)
 
 
 def saturate(u: np.ndarray, u_max: float) -> np.ndarray:
@@ -456,6 +443,31 @@ def saturate(u: np.ndarray, u_max: float) -> np.ndarray:
         return u
     norm = np.linalg.norm(u, axis=1, keepdims=True)
     return u * np.minimum(1.0, u_max / np.maximum(norm, _EPS))
+
+
+def saturate_with_priority(u_safe: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
+    """|u_i| <= u_max with the safety terms first: u = sat(u_safe) + alpha u_form, alpha in [0, 1]
+    the largest with |u| <= u_max (the formation gets what the safety terms leave of the budget).
+
+    alpha solves |s + alpha f|^2 = u_max^2: alpha = (-s.f + sqrt((s.f)^2 - |f|^2 (|s|^2 - u_max^2))) / |f|^2.
+    """
+    s = saturate(u_safe, u_max)
+    f = _as_array(u_form)
+    total = s + f
+    if u_max <= 0:
+        return total
+    over = _sqnorm(total) > u_max * u_max
+    if not _ANY(over, axis=None):
+        return total
+    so, fo = s[over], f[over]
+    a = _sqnorm(fo)
+    b = _dot_rows(so, fo)
+    c = _sqnorm(so) - u_max * u_max  # <= 0: s is saturated
+    disc = np.maximum(b * b - a * c, 0.0)
+    alpha = np.clip((-b + np.sqrt(disc)) / np.maximum(a, _EPS), 0.0, 1.0)
+    out = total.copy()
+    out[over] = so + alpha[:, None] * fo
+    return saturate(out, u_max)  # rounding: never a hair above u_max
 
 
 # --------------------------------------------------------------------------- scalar path
@@ -538,150 +550,45 @@ def _scalar_pair_forces(pairs: list[tuple[int, int, float, float, float, float]]
     return np.array([[a[0] - b[0], a[1] - b[1], a[2] - b[2]] for a, b in zip(pos, neg, strict=True)])
 
 
-def _scalar_heading(p: list[float], v: list[float], t: list[float]) -> tuple[float, float, float]:
-    """`flight_direction` of one UAV."""
-    vx, vy, vz = v
-    if math.sqrt((vx * vx + vy * vy) + vz * vz) <= MIN_SPEED:
-        return t[0] - p[0], t[1] - p[1], t[2] - p[2]
-    return vx, vy, vz
-
-
-def _scalar_in_fov(rx: float, ry: float, rz: float, dist: float, h: tuple[float, float, float], speed: float,
-                   cos_fov: float) -> bool:
-    """`_detect`'s FOV test for one pair: angle(h, rel) < fov, i.e. rel . h > cos(fov) |rel| |h|."""
-    hx, hy, hz = h
-    return (rx * hx + rz * hz) + ry * hy > cos_fov * dist * speed  # the order of `_dot_rows`
-
-
-def _scalar_waypoint_disp(rel: tuple[float, float, float], h: tuple[float, float, float], speed: float,
-                          reach: float, cos_fov: float, step: float, k_max: int) -> tuple[float, float, float]:
-    """`_waypoints`' displacement of one detected UAV/obstacle pair (``rel = c - p``, heading ``h``
-    with |h| = ``speed``, detection range ``reach = radius + r_d``)."""
-    rx, ry, rz = rel
-    hx, hy, hz = h
-    hz0 = hz * 0.0  # the vectorised path multiplies by (1, 1, 0)
-    fn = math.sqrt((hx * hx + hy * hy) + hz0 * hz0)
-    fx, fy, fz = (hx / fn, hy / fn, hz0 / fn) if fn > MIN_SPEED else (0.0, 0.0, 0.0)
-    ax, ay, az = -rx, -ry, -rz * 0.0
-    dot = (ax * fx + az * fz) + ay * fy  # the order of `_dot_rows`
-    ax, ay, az = ax - dot * fx, ay - dot * fy, az - dot * fz
-    an = math.sqrt((ax * ax + ay * ay) + az * az)
-    if an > 1e-9:
-        sx, sy, sz = ax / an, ay / an, az / an
-    else:
-        sx, sy, sz = fy, -fx, fz * 0.0  # f x e_z
-        if math.sqrt((sx * sx + sy * sy) + sz * sz) < 0.5:
-            sx, sy, sz = 0.0, -1.0, 0.0
-    dx, dy, dz = step * (sx - fx), step * (sy - fy), step * (sz - fz)
-    k = k_max
-    for it in range(1, k_max + 1):
-        kf = float(it)
-        tx, ty, tz = rx - kf * dx, ry - kf * dy, rz - kf * dz
-        dist = math.sqrt((tx * tx + ty * ty) + tz * tz)
-        if not (dist < reach and _scalar_in_fov(tx, ty, tz, dist, h, speed, cos_fov)):
-            k = it  # the first waypoint that no longer detects the obstacle
-            break
-    kf = float(k)
-    return kf * dx, kf * dy, kf * dz
-
-
-def _scalar_repulsion_force(rel: tuple[float, float, float], dc: float, d: float, v: list[float],
-                            control: Control, r_o: float) -> tuple[float, float, float]:
-    """`_repulsion`'s force of one near UAV/obstacle pair (surface distance ``d`` < r_o)."""
-    rx, ry, rz = rel
-    ux, uy, uz = (rx / dc, ry / dc, rz / dc) if dc > _EPS else (1.0, 0.0, 0.0)
-    gap = max(d - control.r_s, GAP_FLOOR_FRACTION * (r_o - control.r_s))
-    mag = control.kc1 / (gap * gap) - _profile_shift(control.kc1, control.r_s, r_o, control.collision_profile)
-    closing = max((v[0] * ux + v[2] * uz) + v[1] * uy, 0.0)
-    damp = control.kc2 * closing
-    return -mag * ux - damp * ux, -mag * uy - damp * uy, -mag * uz - damp * uz
-
-
-@functools.lru_cache(maxsize=64)
-def _scalar_obstacle_setup(obstacles: tuple[Obstacle, ...], r_s: float, r_d: float, fov_deg: float,
-                           step: float) -> tuple[tuple[tuple[float, float, float, float], ...], float, float, int]:
-    """(obstacles as (cx, cy, cz, radius) floats, r_o, cos(fov), the waypoint iteration bound), cached."""
-    centers, radii = _obstacle_arrays_cached(obstacles)
-    obs = tuple((cx, cy, cz, r) for (cx, cy, cz), r in zip(centers.tolist(), radii.tolist(), strict=True))
-    r_o = r_s + SAFETY_RANGE_FRACTION * (r_d - r_s)
-    k_max = int(math.ceil(2.0 * (float(radii.max()) + r_d) / step)) + 1  # as `_waypoints`
-    return obs, r_o, math.cos(math.radians(fov_deg)), k_max
-
-
-def _scalar_obstacles(pl: list[list[float]], v: np.ndarray, targets: np.ndarray,
-                      obstacles: Sequence[Obstacle], control: Control) -> tuple[np.ndarray, np.ndarray | None]:
-    """Table 2's waypoints and the safety term per UAV/obstacle pair, as `control_law` uses them:
-    (the targets to use, u_obs (n, 3) or None when `control_law` adds none).
-
-    Per pair exactly `_waypoints` and `_repulsion`. Only pairs within the detection range
-    |p - c| < radius + r_d are evaluated, as in `control_law`'s vectorised path (the safety term
-    acts within r_o < r_d of the surface), and a pair with an axis offset >= radius + r_d is
-    skipped before its distance is taken (exact: |p - c| >= each |offset|). ``targets`` is not
-    modified.
-    """
-    r_d, step = control.r_d, control.obstacle_step_m
-    obs, r_o, cos_fov, k_max = _scalar_obstacle_setup(tuple(obstacles), control.r_s, r_d, control.fov_deg, step)
-    tl = None  # the targets as rows, once a UAV detects an obstacle
-    u_obs = None  # rows, once a pair is in range (then `control_law` adds u_obs, zeros included)
-    for i, p in enumerate(pl):
-        px, py, pz = p
-        heading = None
-        total = None
-        for cx, cy, cz, rad in obs:
-            rx, ry, rz = cx - px, cy - py, cz - pz
-            reach = rad + r_d
-            if not (-reach < rx < reach and -reach < ry < reach and -reach < rz < reach):
-                continue
-            dc = math.sqrt((rx * rx + ry * ry) + rz * rz)
-            if not dc < reach:
-                continue
-            if u_obs is None:
-                u_obs = [[0.0, 0.0, 0.0] for _ in pl]
-            if heading is None:  # Table 2's detection: in range, then the FOV of a moving heading
-                vi = v[i].tolist()
-                heading = _scalar_heading(p, vi, targets[i].tolist())
-                hx, hy, hz = heading
-                speed = math.sqrt((hx * hx + hy * hy) + hz * hz)
-            if speed > MIN_SPEED and _scalar_in_fov(rx, ry, rz, dc, heading, speed, cos_fov):
-                wx, wy, wz = _scalar_waypoint_disp((rx, ry, rz), heading, speed, reach, cos_fov, step, k_max)
-                total = [0.0, 0.0, 0.0] if total is None else total
-                total[0] += wx
-                total[1] += wy
-                total[2] += wz
-            d = dc - rad
-            if d < r_o:
-                fx, fy, fz = _scalar_repulsion_force((rx, ry, rz), dc, d, vi, control, r_o)
-                ui = u_obs[i]
-                ui[0] += fx
-                ui[1] += fy
-                ui[2] += fz
-        if total is not None:
-            tl = targets.tolist() if tl is None else tl
-            tl[i] = [px + total[0], py + total[1], pz + total[2]]
-    use = targets if tl is None else np.array(tl, dtype=np.float64)
-    return use, (np.array(u_obs) if u_obs is not None and control.obstacle_repulsion else None)
-
-
-def _scalar_eligible(p: np.ndarray, v: np.ndarray, targets: np.ndarray, obstacles: Sequence[Obstacle]) -> bool:
-    """Whether `_control_law_scalar` applies: a small fleet, (n, 3) p and v (and targets with obstacles)."""
+def _pair_terms(p: np.ndarray, v: np.ndarray, control: Control) -> np.ndarray:
+    """Eq. 8-9 over N_i: in plain floats for a small fleet with few pairs (bit-identical to
+    `collision_avoidance`, see Performance), else vectorised."""
     n = p.shape[0]
-    return n <= SCALAR_MAX_N and p.shape == v.shape == (n, 3) and (not obstacles or targets.shape == (n, 3))
+    if n <= SCALAR_MAX_N and p.shape == v.shape == (n, 3):
+        pl = p.tolist()
+        pairs = _scalar_pairs(pl, control.r_d, SCALAR_MAX_PAIRS) if n >= 2 else []
+        if pairs is not None:
+            return _scalar_pair_forces(pairs, v.tolist(), control) if pairs else np.zeros((n, 3))
+    return collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2, control.collision_profile)
 
 
-def _control_law_scalar(p: np.ndarray, v: np.ndarray, targets: np.ndarray, v_ref: np.ndarray, control: Control,
-                        obstacles: Sequence[Obstacle]) -> np.ndarray:
-    """`control_law` before saturation with the pair terms in plain floats (see `_scalar_eligible`)."""
-    pl = p.tolist()
-    use_targets, u_obs = _scalar_obstacles(pl, v, targets, obstacles, control) if obstacles else (targets, None)
-    u = formation_control(p, v, use_targets, v_ref, control.kp, control.kv)
-    pairs = _scalar_pairs(pl, control.r_d, SCALAR_MAX_PAIRS) if len(pl) >= 2 else []
-    if pairs is None:  # a dense fleet: the vectorised sums cost less than many pairs in plain floats
-        u += collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2, control.collision_profile)
-    else:
-        u += _scalar_pair_forces(pairs, v.tolist(), control) if pairs else 0.0  # none: `collision_avoidance`'s zeros
-    if u_obs is not None:
-        u += u_obs
-    return u
+def control_terms(
+    p: np.ndarray,
+    v: np.ndarray,
+    targets: np.ndarray,
+    v_ref: np.ndarray,
+    control: Control,
+    obstacles: Sequence[Obstacle] = (),
+    room: Room | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(u_form, u_safe), both (n, 3): eq. 7 toward the targets (Table 2's waypoints replacing the
+    targets of UAVs that detect an obstacle) and the safety terms: eq. 8-9 between UAVs, our
+    eq. 8-9 against obstacle surfaces (``control.obstacle_repulsion``) and against the room's
+    faces (``room``; the geofence)."""
+    p, v = _as_array(p), _as_array(v)
+    use_targets = _as_array(targets)
+    u_safe = _pair_terms(p, v, control)
+    if obstacles:
+        d, normal = geometry.obstacle_surface(p, obstacles)
+        # detection needs d < r_d and the safety term d < r_o < r_d: when no UAV is that close to
+        # any obstacle, both contribute exactly nothing
+        if _ANY(d < control.r_d, axis=None):
+            use_targets, _ = _waypoints(p, v, use_targets, d, normal, obstacles, control)
+            if control.obstacle_repulsion:
+                u_safe = u_safe + _surface_push(v, d, normal, control)
+    if room is not None:
+        u_safe = u_safe + wall_repulsion(p, v, room, control)
+    return formation_control(p, v, use_targets, v_ref, control.kp, control.kv), u_safe
 
 
 def control_law(
@@ -691,34 +598,16 @@ def control_law(
     v_ref: np.ndarray,
     control: Control,
     obstacles: Sequence[Obstacle] = (),
+    room: Room | None = None,
 ) -> np.ndarray:
-    """Eq. 10: u = u_f + u_c (+ our obstacle safety term), with Table 2's waypoints; (n, 3).
+    """Eq. 10 inside the envelope: u = u_f + u_c (+ our obstacle and wall terms), (n, 3), with
+    |u_i| <= ``control.u_max`` and the safety terms first (`saturate_with_priority`).
 
     ``targets`` are the formation targets c_v (eq. 7), ``v_ref`` the flock velocity ((3,) or
-    (n, 3)). Detected obstacles replace targets by avoidance waypoints; ``control.u_max > 0``
-    saturates |u_i|.
+    (n, 3)). Detected obstacles replace targets by avoidance waypoints (Table 2).
     """
-    p, v = _as_array(p), _as_array(v)
-    if _scalar_eligible(p, v, t_arr := _as_array(targets), obstacles):
-        u = _control_law_scalar(p, v, t_arr, v_ref, control, obstacles)
-        return u if control.u_max <= 0 else saturate(u, control.u_max)
-    use_targets = targets
-    u_obs = None
-    if obstacles:
-        centers, radii = _obstacle_arrays(obstacles)
-        rel = centers[None, :, :] - p[:, None, :]  # (n, K, 3) towards the centres
-        dc = _norm_rows(rel)
-        # Detection needs |p - c| < radius + r_d and the safety term |p - c| - radius < r_o < r_d:
-        # when no UAV is that close to any obstacle, both contribute exactly nothing.
-        if _ANY(dc < radii + control.r_d, axis=None):
-            use_targets, _ = _waypoints(p, v, _as_array(targets), rel, dc, radii, control)
-            if control.obstacle_repulsion:
-                u_obs = _repulsion(v, rel, dc, radii, control)
-    u = formation_control(p, v, use_targets, v_ref, control.kp, control.kv)
-    u += collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2, control.collision_profile)
-    if u_obs is not None:
-        u += u_obs
-    return saturate(u, control.u_max)
+    u_form, u_safe = control_terms(p, v, targets, v_ref, control, obstacles, room)
+    return saturate_with_priority(u_safe, u_form, control.u_max)
 
 
 def min_pair_distance(p: np.ndarray) -> float:
@@ -735,10 +624,7 @@ def min_pair_distance(p: np.ndarray) -> float:
 
 
 def obstacle_clearance(p: np.ndarray, obstacles: Sequence[Obstacle]) -> float:
-    """Smallest distance from a UAV to an obstacle surface (|p - c| - radius); inf if no obstacles."""
+    """Smallest signed distance from a UAV to an obstacle surface; inf if no obstacles."""
     if not obstacles:
         return math.inf
-    p = _as_array(p)
-    centers, radii = _obstacle_arrays(obstacles)
-    d = np.linalg.norm(p[:, None, :] - centers[None, :, :], axis=-1) - radii[None, :]
-    return float(d.min())
+    return float(geometry.obstacle_distances(_as_array(p), obstacles).min())

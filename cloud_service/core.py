@@ -6,6 +6,13 @@ is no longer controlled and the CVT is re-planned for the rest (`FormationPlan.r
 is frozen where it was last seen and stays in the collision-avoidance term as a neighbour to keep
 clear of (a UAV whose flight computer died hovers or lands there). A UAV that comes back is
 re-anchored to its telemetry and taken back into the CVT.
+
+Take-off (`cloud_service.takeoff`): UAVs whose pads are closer than r_s are released in waves;
+one not yet released is held on its pad (u = 0) and avoided by the others.
+
+Silent UAVs (`cloud_service.twin.EdgeModel`): when a UAV's telemetry stops, its twin flies what
+the edge flies by the edge's own rules (hold, then the failsafe brake) instead of the cloud's
+references; the reference is still computed and sent (it may get through).
 """
 
 from __future__ import annotations
@@ -17,8 +24,12 @@ import numpy as np
 from cloud_service.control import control_law
 from cloud_service.formation import FormationPlan
 from cloud_service.schedule import ReferenceSchedule
-from cloud_service.twin import VirtualTwin
+from cloud_service.takeoff import TakeoffPlan
+from cloud_service.twin import EdgeModel, VirtualTwin
+from common.envelope import Envelope
 from common.scenario import Scenario
+
+_REF_STEPS_KEPT = 256  # reference seq -> step entries kept per UAV (telemetry acknowledges recent ones)
 
 
 @dataclass(frozen=True)
@@ -38,9 +49,14 @@ class CloudCore:
     def __init__(self, scenario: Scenario, plan: FormationPlan | None = None):
         self.scenario = scenario
         self.plan = plan or FormationPlan.build(scenario)
-        self.twin = VirtualTwin(scenario.start_positions())
+        pads = scenario.start_positions()
+        self.twin = VirtualTwin(pads, Envelope.of(scenario))
+        self.takeoff = TakeoffPlan(pads, scenario.control.r_s, scenario.dt)
+        self.edges = EdgeModel(scenario.n_uavs, max(1, int(round(scenario.failsafe.silence_s / scenario.dt))),
+                               scenario.failsafe.kv_hold)
         self.schedule = ReferenceSchedule(scenario.schedule, scenario.n_uavs)
         self.next_ref_seq = np.zeros(scenario.n_uavs, dtype=np.int64)
+        self._ref_steps: list[dict[int, int]] = [{} for _ in range(scenario.n_uavs)]
         self._set_members(np.ones(scenario.n_uavs, dtype=bool))
         self.replans = 0
 
@@ -68,17 +84,36 @@ class CloudCore:
         t = step * sc.dt
         targets = self.plan.targets(t)
         v_ref = self.plan.velocity(t)
-        u = control_law(self.twin.p, self.twin.v, targets, v_ref, sc.control, sc.obstacles)
+        u = control_law(self.twin.p, self.twin.v, targets, v_ref, sc.control, sc.obstacles, sc.room)
         if not self._all_active:
             # a UAV that left stays in the law as a frozen neighbour (its last known position is
             # avoided like any other UAV), but is not controlled
             u[~self.active] = 0.0
+        if not self.takeoff.done:
+            u[~self.takeoff.update(self.twin.p)] = 0.0  # held on its pad until its wave goes
         send = self.schedule.select(step, u, self.active)
-        self.twin.step(u, sc.dt)
+        flown = self.edges.apply(step, u, self.twin.v)
+        if not self._all_active and flown is not u:
+            flown[~self.active] = 0.0
+        self.twin.step(flown, sc.dt)
         return CloudStep(step=step, u=u, targets=targets, send=send)
 
-    def take_ref_seq(self, index: int) -> int:
-        """The sequence number of the next reference to UAV row ``index`` (per-UAV counter from 0)."""
+    def take_ref_seq(self, index: int, step: int = -1) -> int:
+        """The sequence number of the next reference to UAV row ``index`` (per-UAV counter from 0),
+        remembered with the ``step`` it is for."""
         seq = int(self.next_ref_seq[index])
         self.next_ref_seq[index] += 1
+        if step >= 0:
+            steps = self._ref_steps[index]
+            steps[seq] = step
+            if len(steps) > _REF_STEPS_KEPT:
+                del steps[min(steps)]
         return seq
+
+    def heard(self, index: int, u_hat: np.ndarray, ref_seq: int, step: int) -> None:
+        """Telemetry of UAV row ``index`` up to ``step`` arrived, acknowledging reference ``ref_seq``."""
+        self.edges.heard(index, u_hat, self._ref_steps[index].get(ref_seq, step))
+
+    def lost(self, index: int) -> None:
+        """The telemetry expected from UAV row ``index`` did not arrive: model its edge as silent."""
+        self.edges.lost(index)

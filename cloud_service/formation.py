@@ -13,8 +13,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cloud_service.lloyd import assign_targets, lloyd_cvt
-from common.scenario import Flock, Scenario
+from cloud_service.lloyd import FreeMask, assign_targets, lloyd_cvt
+from common import geometry
+from common.scenario import Flock, Scenario, surface_range
+
+
+def free_space(scenario: Scenario) -> FreeMask:
+    """Where a formation target may lie: at least r_o (`surface_range`) from every obstacle
+    surface and room face, so no surface's spring-damper acts on a UAV at its target."""
+    margin = surface_range(scenario.control)
+    return functools.partial(geometry.free_mask, obstacles=scenario.obstacles, room=scenario.room, margin=margin)
 
 
 @dataclass(frozen=True)
@@ -28,7 +36,7 @@ class FormationPlan:
     def build(cls, scenario: Scenario) -> FormationPlan:
         """Lloyd (Table 1) seeded from ``default_rng([seed, 2])``, assigned from the start positions."""
         rng = np.random.default_rng([scenario.seed, 2])
-        generators = lloyd_cvt(scenario.region, scenario.n_uavs, scenario.lloyd, rng)
+        generators = lloyd_cvt(scenario.region, scenario.n_uavs, scenario.lloyd, rng, free=free_space(scenario))
         base = assign_targets(scenario.start_positions(), generators)
         base.setflags(write=False)
         return cls(base_targets=base, flock=scenario.flock)
@@ -82,7 +90,8 @@ class FormationPlan:
             out = base
         else:
             rng = np.random.default_rng([scenario.seed, 3, *(int(i) + 1 for i in idx)])
-            generators = lloyd_cvt(scenario.region, idx.size, scenario.lloyd, rng, init=base[idx])
+            generators = lloyd_cvt(scenario.region, idx.size, scenario.lloyd, rng, init=base[idx],
+                                   free=free_space(scenario))
             shift = (positions[idx] - base[idx]).mean(axis=0) if t is None else self.offset(t)
             base[idx] = assign_targets(positions[idx] - shift, generators)
             out = base

@@ -29,12 +29,17 @@ crossing segments strictly shortens the total, by the triangle inequality).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from common.scenario import Lloyd, Region
+
+#: ``free(points (m, 3)) -> (m,) bool``: where the density rho of Table 1 is non-zero
+FreeMask = Callable[[np.ndarray], np.ndarray]
 
 #: Sample sets at least this large are assigned to generators with every core (``workers=-1``).
 PARALLEL_SAMPLES = 20_000
@@ -64,8 +69,15 @@ def lloyd_cvt(
     params: Lloyd,
     rng: np.random.Generator,
     init: np.ndarray | None = None,
+    free: FreeMask | None = None,
 ) -> np.ndarray:
     """Probabilistic generalized Lloyd's method (Table 1): (n, 3) CVT generators of ``region``.
+
+    ``free`` restricts the density rho to the free space (our extension for rooms with
+    obstacles): samples where it is False are dropped, and at the end a generator that is not
+    free (the mean of a cell wrapped around an obstacle can fall inside it) moves to the free
+    sample of its last cell nearest to it. Without obstacles near Q it keeps every sample, so
+    the generators are the same as without it.
 
     ``init`` (n, 3) optionally gives the initial generators (projected onto Q); otherwise they are
     ``n`` uniform samples of Q drawn from ``rng``. Deterministic for a given ``rng`` state. Each
@@ -86,8 +98,17 @@ def lloyd_cvt(
     # the nearest-generator query is exact, so threads do not change the result; they pay off
     # only for large sample sets (1000 cells need ~100 samples each: 100,000 per iteration)
     workers = -1 if params.samples >= PARALLEL_SAMPLES else 1
+    y3 = np.empty((params.samples, 3))
+    y3[:, 2] = region.lo[2]
     for _ in range(params.iterations):
         y = lo + (hi - lo) * rng.random((params.samples, dims))
+        if free is not None:
+            y3[:, :dims] = y
+            keep = free(y3)
+            if not keep.all():
+                y = y[keep]
+                if len(y) == 0:
+                    continue
         _, nearest = cKDTree(x).query(y, workers=workers)
         counts = np.bincount(nearest, minlength=n).astype(np.float64)
         sums = np.stack([np.bincount(nearest, weights=y[:, d], minlength=n) for d in range(dims)], axis=1)
@@ -100,7 +121,21 @@ def lloyd_cvt(
     out[:, :dims] = x
     if dims == 2:
         out[:, 2] = region.lo[2]
+    if free is not None:
+        stuck = ~free(out)
+        if stuck.any():
+            out[stuck] = _nearest_free(out[stuck], region, free, rng)
     return out
+
+
+def _nearest_free(points: np.ndarray, region: Region, free: FreeMask, rng: np.random.Generator) -> np.ndarray:
+    """For each point, the nearest of a fresh set of free samples of Q (2000 per point, at least)."""
+    candidates = sample_region(region, max(2000, 2000 * len(points)), rng)
+    candidates = candidates[free(candidates)]
+    if len(candidates) == 0:
+        return points
+    _, idx = cKDTree(candidates).query(points)
+    return candidates[idx]
 
 
 def assign_targets(positions: np.ndarray, targets: np.ndarray) -> np.ndarray:

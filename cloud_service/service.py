@@ -180,9 +180,14 @@ class CloudService(ServiceShell):
         members = set(tick.active) if tick.active else set(sc.uav_ids)
         # from the second tick on: the UAVs that stepped the previous tick (telemetry here or lost on the way)
         controlled = members if tick.step0 == 0 else {u for u in members if reports.get(u) is not None or u in noted}
+        if resuming:
+            core.takeoff.release_all()  # a cloud started mid-run finds the fleet airborne
         for uav, batch in reports.items():
             if batch is None:
+                if uav in noted or tick.step0 > 0:
+                    core.lost(uav - 1)  # its twin follows the edge's own rules until it is heard again
                 continue
+            core.heard(uav - 1, batch.u_hat[-1], batch.ref_seq, tick.step0)
             rejoining = uav in controlled and not core.active[uav - 1]
             if sc.twin.sync or resuming or rejoining:
                 core.twin.reanchor(uav - 1, batch.p[-1], batch.v[-1])
@@ -217,7 +222,7 @@ class CloudService(ServiceShell):
                     log.error("tick %d: a reference at step %d inside a fixed-schedule batch; not sent", tick.seq, k)
                     sent[j, i] = False
                     continue
-                payload = self._reference(int(i) + 1, k, core.take_ref_seq(int(i)), cs.u[i])
+                payload = self._reference(int(i) + 1, k, core.take_ref_seq(int(i), k), cs.u[i])
                 ref_bytes[j, i] = len(payload)
                 outgoing.append((protocol.ref_key(self.fleet, int(i) + 1), payload))
                 ref_steps.setdefault(int(i) + 1, []).append(k)
@@ -285,6 +290,11 @@ class CloudService(ServiceShell):
         sc, core = self.scenario, self.core
         period = sc.dt / start.speed
         used = dict.fromkeys(sc.uav_ids, -1)  # newest telemetry seq used per UAV
+        heard_at = dict.fromkeys(sc.uav_ids, 0)  # the step at which each UAV's newest telemetry came
+        # an edge reports every batch (at most the schedule's gap of steps): two gaps and a margin
+        # without telemetry and its twin follows the edge's link-loss rules
+        gap = sc.schedule.max_silence if sc.schedule.kind == "event" else sc.schedule.period
+        silent_after = 2 * gap + max(2, int(round(0.05 / sc.dt)))
         steps = min(start.steps, sc.steps)
         for k in range(steps):
             delay = start.epoch + k * period - time.time()
@@ -296,8 +306,13 @@ class CloudService(ServiceShell):
                 alive = set(self._alive)
             for uav, batch in batches.items():
                 used[uav] = batch.seq
+                heard_at[uav] = k
+                core.heard(uav - 1, batch.u_hat[-1], batch.ref_seq, batch.step0 + batch.n)
                 if sc.twin.sync or not core.active[uav - 1]:
                     core.twin.reanchor(uav - 1, batch.p[-1], batch.v[-1])
+            for uav, at in heard_at.items():
+                if k - at > silent_after and not core.edges.silent[uav - 1]:
+                    core.lost(uav - 1)
             if core.set_active(np.array([u in alive for u in sc.uav_ids]), k):
                 log.warning("step %d: fleet is now %s, CVT re-planned", k, sorted(alive))
             self._out = []
@@ -305,7 +320,7 @@ class CloudService(ServiceShell):
             cs = core.step(k)
             ref_bytes = np.zeros((1, sc.n_uavs), dtype=np.int32)
             for i in np.flatnonzero(cs.send):
-                payload = self._reference(int(i) + 1, k, core.take_ref_seq(int(i)), cs.u[i])
+                payload = self._reference(int(i) + 1, k, core.take_ref_seq(int(i), k), cs.u[i])
                 ref_bytes[0, i] = len(payload)
                 self._put(protocol.ref_key(self.fleet, int(i) + 1), payload)
             self._record.append((k, k, 1, cs.u[None], cs.targets[None], np.stack([p_before, core.twin.p]),

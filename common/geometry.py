@@ -24,54 +24,51 @@ FACE_NORMALS.setflags(write=False)
 FACE_NAMES = ("wall x-", "wall x+", "wall y-", "wall y+", "floor", "ceiling")
 
 
-def obstacle_surface(p: np.ndarray, obstacles: Sequence[Obstacle], room: Room) -> tuple[np.ndarray, np.ndarray]:
-    """(d (n, K), q (n, K, 3)): signed distance from each point of ``p`` (n, 3) to each obstacle's
-    surface and the nearest surface point. A cylinder spans the room's floor to its ceiling."""
+def obstacle_surface(p: np.ndarray, obstacles: Sequence[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
+    """(d (n, K), normal (n, K, 3)): signed distance from each point of ``p`` (n, 3) to each
+    obstacle's surface (negative inside) and the outward unit normal at the nearest surface point
+    ``q = p - d * normal``. A cylinder is vertical and unbounded in z (it spans the room)."""
     p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
     n, k = p.shape[0], len(obstacles)
     d = np.empty((n, k))
-    q = np.empty((n, k, 3))
+    normal = np.empty((n, k, 3))
     for j, ob in enumerate(obstacles):
-        d[:, j], q[:, j] = _surface(p, ob, room)
-    return d, q
+        d[:, j], normal[:, j] = surface(p, ob)
+    return d, normal
 
 
-def _surface(p: np.ndarray, ob: Obstacle, room: Room) -> tuple[np.ndarray, np.ndarray]:
+def surface(p: np.ndarray, ob: Obstacle) -> tuple[np.ndarray, np.ndarray]:
+    """(d (m,), outward normal (m, 3)) of one obstacle for points ``p`` (m, 3)."""
     if ob.shape == "box":
-        lo, hi = np.array(ob.lo), np.array(ob.hi)
-        return _box_surface(p, lo, hi)
-    c = np.array(ob.center)
-    rel = p - c
+        return _box_surface(p, np.array(ob.lo), np.array(ob.hi))
+    rel = p - np.array(ob.center)
     if ob.shape == "cylinder":
         rel[:, 2] = 0.0
-    dist = np.sqrt(np.sum(rel * rel, axis=1))
+    dist = np.sqrt((rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]) + rel[:, 2] * rel[:, 2])
     unit = np.where(dist[:, None] > _EPS, rel / np.maximum(dist, _EPS)[:, None], np.array([1.0, 0.0, 0.0]))
-    q = p - rel + ob.radius * unit  # on a cylinder: the point at the UAV's height
-    return dist - ob.radius, q
+    return dist - ob.radius, unit
 
 
 def _box_surface(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    clipped = np.clip(p, lo, hi)
-    out = p - clipped
-    dist_out = np.sqrt(np.sum(out * out, axis=1))
-    inside = dist_out <= 0.0
-    d = dist_out.copy()
-    q = clipped.copy()
+    out = p - np.clip(p, lo, hi)
+    dist = np.sqrt((out[:, 0] * out[:, 0] + out[:, 1] * out[:, 1]) + out[:, 2] * out[:, 2])
+    inside = dist <= _EPS
+    d = dist.copy()
+    normal = out / np.maximum(dist, _EPS)[:, None]
     if np.any(inside):
         pi = p[inside]
-        faces = np.concatenate([pi - lo, hi - pi], axis=1)  # (m, 6) depth below each face
-        f = np.argmin(faces, axis=1)
-        d[inside] = -faces[np.arange(len(f)), f]
-        qi = pi.copy()
-        axis = f % 3
-        qi[np.arange(len(f)), axis] = np.where(f < 3, lo[axis], hi[axis])
-        q[inside] = qi
-    return d, q
+        depth = np.concatenate([pi - lo, hi - pi], axis=1)  # (m, 6) depth below each face
+        f = np.argmin(depth, axis=1)
+        d[inside] = -depth[np.arange(len(f)), f]
+        ni = np.zeros((len(f), 3))
+        ni[np.arange(len(f)), f % 3] = np.where(f < 3, -1.0, 1.0)
+        normal[inside] = ni
+    return d, normal
 
 
-def obstacle_distances(p: np.ndarray, obstacles: Sequence[Obstacle], room: Room) -> np.ndarray:
+def obstacle_distances(p: np.ndarray, obstacles: Sequence[Obstacle]) -> np.ndarray:
     """(n, K) signed distances to the obstacle surfaces (negative inside)."""
-    return obstacle_surface(p, obstacles, room)[0]
+    return obstacle_surface(p, obstacles)[0]
 
 
 def face_distances(p: np.ndarray, room: Room) -> np.ndarray:
@@ -98,17 +95,17 @@ def clearance_series(p: np.ndarray, obstacles: Sequence[Obstacle], room: Room) -
     faces = np.full(T * n, np.inf)
     if np.any(ok):
         if obstacles:
-            obs[ok] = obstacle_distances(flat[ok], obstacles, room).min(axis=1)
+            obs[ok] = obstacle_distances(flat[ok], obstacles).min(axis=1)
         faces[ok] = face_distances(flat[ok], room).min(axis=1)
     return obs.reshape(T, n).min(axis=1), faces.reshape(T, n).min(axis=1)
 
 
-def free_mask(points: np.ndarray, obstacles: Sequence[Obstacle], room: Room, margin: float) -> np.ndarray:
+def free_mask(points: np.ndarray, *, obstacles: Sequence[Obstacle], room: Room, margin: float) -> np.ndarray:
     """(m,) True where a point is at least ``margin`` from every obstacle surface and room face."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     ok = face_distances(points, room).min(axis=1) >= margin
     if obstacles:
-        ok &= obstacle_distances(points, obstacles, room).min(axis=1) >= margin
+        ok &= obstacle_distances(points, obstacles).min(axis=1) >= margin
     return ok
 
 
@@ -117,4 +114,4 @@ def free_fraction(region: Region, obstacles: Sequence[Obstacle], room: Room, mar
     """The fraction of a regular grid over ``region`` that `free_mask` keeps."""
     axes = [np.linspace(lo, hi, per_axis if hi > lo else 1) for lo, hi in zip(region.lo, region.hi, strict=True)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    return float(free_mask(grid, obstacles, room, margin).mean())
+    return float(free_mask(grid, obstacles=obstacles, room=room, margin=margin).mean())

@@ -688,13 +688,14 @@ def _check_layout(sc: Scenario) -> None:
             if not _inside_room(room, pad):
                 raise ScenarioError(f"start.positions[{i}]: {tuple(pad.tolist())} is outside the room "
                                     f"{room.lo} .. {room.hi} (in a wall, the floor or the ceiling)")
-        d = geometry.obstacle_distances(pads, sc.obstacles, room)
+        d = geometry.obstacle_distances(pads, sc.obstacles)
         if d.size and d.min() <= 0:
             i, k = np.unravel_index(int(d.argmin()), d.shape)
             raise ScenarioError(f"start.positions[{i}]: {tuple(pads[i].tolist())} is inside obstacles[{k}]")
     else:
         for corner, name in ((np.array(sc.start.lo), "lo"), (np.array(sc.start.hi), "hi")):
             if not _inside_room(room, corner):
-                raise ScenarioError(f"start.{name}: {tuple(corner.tolist())} is outside the room {room.lo} .. {room.hi}")
+                raise ScenarioError(f"start.{name}: {tuple(corner.tolist())} is outside the room "
+                                    f"{room.lo} .. {room.hi}")
     if sc.obstacles and geometry.free_fraction(sc.region, sc.obstacles, room, 0.0) == 0.0:
         raise ScenarioError("region: lies entirely inside the obstacles; the CVT has no free space")

@@ -107,7 +107,7 @@ def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | 
             for i, edge in enumerate(edges):
                 u_ref = None
                 if cs.send[i]:
-                    ref = protocol.Reference(uav=i + 1, step=k, seq=cloud.take_ref_seq(i), u=cs.u[i], sender="cloud")
+                    ref = protocol.Reference(uav=i + 1, step=k, seq=cloud.take_ref_seq(i, k), u=cs.u[i], sender="cloud")
                     payload = (auth.sign(ref, fleet_key) if fleet_key is not None else ref).encode()
                     counters.ref_msgs[i] += 1
                     counters.ref_bytes[i] += len(payload)

@@ -8,7 +8,9 @@ silent (no reference):
 - ``failsafe``: silent for longer than ``failsafe.silence_s``: like an autopilot's link-loss
   failsafe the UAV stops following the SNN and brakes to a hover, ``u = -kv_hold * v``.
 
-A reference ends ``hold``/``failsafe`` at once.
+A reference ends ``hold``/``failsafe`` at once. Whatever the mode, the plant flies inside the
+physical envelope (`common.envelope`): |u| <= u_max, |v| <= v_max, never below the floor, so no
+reference (forged, buggy or a spike burst) can make the UAV pull more than it can.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.dynamics import integrate
+from common.envelope import Envelope, fly_one
 from common.scenario import Scenario
 from edge_agent.snn import SpikeCodingNetwork
 
@@ -28,7 +30,7 @@ class EdgeStep(NamedTuple):
     """One step's result (immutable; a NamedTuple is built ~3x faster than a frozen dataclass)."""
 
     u_hat: np.ndarray  # the SNN output this step
-    u_applied: np.ndarray  # what the plant flew on (u_hat, or the failsafe brake)
+    u_applied: np.ndarray  # what the plant flew on (u_hat or the failsafe brake, inside the envelope)
     spikes: int
     fired: np.ndarray
     mode: str
@@ -54,6 +56,7 @@ class EdgeCore:
         self.failsafe_after = max(1, int(round(scenario.failsafe.silence_s / scenario.dt)))
         self.silent_steps = 0
         self.mode = "track"
+        self.envelope = Envelope.of(scenario)
 
     def step(self, u_ref: np.ndarray | None) -> EdgeStep:
         """One step: feed the reference (or nothing) to the SNN, fly the plant on its output."""
@@ -67,5 +70,5 @@ class EdgeCore:
             mode = "track" if silent <= self.track_gap else "hold"
             u_applied = u_hat
         self.mode = mode
-        self.p, self.v = integrate(self.p, self.v, u_applied, self.dt)
+        self.p, self.v, u_applied = fly_one(self.p, self.v, u_applied, self.dt, self.envelope)
         return EdgeStep(u_hat, u_applied, snn.spikes_last_step, snn.fired_last_step, mode)
