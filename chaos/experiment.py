@@ -517,9 +517,10 @@ def evaluate(hypothesis: Hypothesis, report: Mapping[str, Any], record: FlightRe
 
     if h.min_separation_m is not None:
         bound = r_s if h.min_separation_m == "r_s" else float(h.min_separation_m)
-        sep = report.get("fleet", {}).get("min_separation_m")
+        fleet = report.get("fleet", {})
+        sep = fleet.get("min_separation_after_takeoff_m", fleet.get("min_separation_m"))
         checks.append(Check("min_separation_m", bound, sep, sep is None or sep >= bound,
-                            "whole run" + (" (r_s)" if h.min_separation_m == "r_s" else "")))
+                            "after take-off" + (" (r_s)" if h.min_separation_m == "r_s" else "")))
     steady = _steady_mask(steps, dist, heals, int(round(h.settle_s / dt)))
     for name, bound, series in (("max_deviation_m", h.max_deviation_m, dev),
                                 ("max_tracking_error", h.max_tracking_error, trk)):

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from common.files import write_atomic
+from common.safety import envelope_peaks, safety_events
 from common.scenario import Scenario
 
 REPORT_SCHEMA = 1
@@ -122,26 +123,6 @@ def _kdtree(points: np.ndarray):  # noqa: ANN202 - scipy's cKDTree
     return cKDTree(points)
 
 
-def violating_pairs(p: np.ndarray, r_s: float) -> int:
-    """Distinct UAV pairs that were ever closer than ``r_s``."""
-    pairs: set[tuple[int, int]] = set()
-    for k in range(p.shape[0]):
-        pk = p[k]
-        if np.all(np.isfinite(pk)):
-            pairs |= _kdtree(pk).query_pairs(r_s)
-    return len(pairs)
-
-
-def obstacle_clearance_series(p: np.ndarray, scenario: Scenario) -> np.ndarray:
-    """Per step, the smallest distance from any UAV to any obstacle surface (inf without obstacles)."""
-    if not scenario.obstacles:
-        return np.full(p.shape[0], np.inf)
-    centers = np.array([o.center for o in scenario.obstacles])
-    radii = np.array([o.radius for o in scenario.obstacles])
-    d = np.linalg.norm(p[:, :, None, :] - centers[None, None], axis=-1) - radii
-    return np.nanmin(d.reshape(p.shape[0], -1), axis=1)
-
-
 def _finite(x: float) -> float | None:
     """JSON has no inf/NaN: report them as null."""
     return float(x) if math.isfinite(x) else None
@@ -198,7 +179,8 @@ def build_report(
             "snn_ops": int(snn_ops[i]),
         })
     sep = min_separation_series(record.edge_p)
-    clearance = obstacle_clearance_series(record.edge_p, scenario)
+    safety = safety_events(scenario, record.edge_p, dt, sep)
+    peaks = envelope_peaks(record.u, record.edge_v, dt)
     final_targets = record.targets[-1] + 0.0
     formation_error = float(np.nanmean(np.linalg.norm(record.edge_p[-1] - final_targets, axis=1)))
     total_msgs = int(ref_msgs.sum() + state_msgs.sum())
@@ -218,8 +200,19 @@ def build_report(
         "uavs": uavs,
         "fleet": {
             "min_separation_m": _finite(float(sep.min())),
-            "safety_violations": violating_pairs(record.edge_p, scenario.control.r_s),
-            "min_obstacle_clearance_m": _finite(float(clearance.min())),
+            "safety_violations": safety["safety_violations"],  # pairs below r_s after take-off
+            "min_obstacle_clearance_m": _finite(safety["min_obstacle_clearance_m"]),
+            "min_separation_after_takeoff_m": _finite(safety["min_separation_after_takeoff_m"]),
+            "takeoff_end_s": safety["takeoff_end_s"],
+            "pad_pairs_below_r_s": safety["pad_pairs_below_r_s"],
+            "min_wall_clearance_m": _finite(safety["min_wall_clearance_m"]),
+            "min_floor_clearance_m": _finite(safety["min_floor_clearance_m"]),
+            "min_ceiling_clearance_m": _finite(safety["min_ceiling_clearance_m"]),
+            "surface_violations": safety["surface_violations"],  # UAV/surface pairs: obstacle, wall, floor, ceiling
+            "violations": safety["violations"],
+            "u_max": scenario.control.u_max,
+            "v_max": scenario.control.v_max,
+            **peaks,
             "formation_error_m": formation_error,
             "utilization_mean": float(np.mean([u["utilization"] for u in uavs])),
             "compute_saving_vs_ann": float(1.0 - sum(snn_ops) / ann_total) if ann_total else 0.0,

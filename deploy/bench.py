@@ -228,7 +228,7 @@ def fleet_run(scenario: Scenario, agents_per_process: int = 1) -> dict[str, floa
         t_fleet = time.perf_counter() - t0
         t1 = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):
-            finish_run(scenario, result, "fleet", t_fleet, None, True, run_dir=run_dir)
+            finish_run(scenario, result, "fleet", t_fleet, None, True, run_dir=run_dir, exit_on_violation=False)
         t_report = time.perf_counter() - t1
     step = float(result.timings["stepping_s"])
     startup = float(result.timings["startup_s"])

@@ -288,7 +288,7 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
     report = None
     if result is not None:
         try:
-            report = finish_run(sc, result, "chaos", wall, None, quiet, run_dir=run_dir)
+            report = finish_run(sc, result, "chaos", wall, None, quiet, run_dir=run_dir, exit_on_violation=False)
         except ValueError as exc:  # e.g. no flight data at all: the report has NaN where numbers belong
             error = f"no usable flight record ({exc}); see {run_dir / 'logs'}"
     if report is None:
@@ -351,9 +351,11 @@ def chaos_run(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No summary tables.")] = False,
     no_report: Annotated[bool, typer.Option("--no-report", help="Skip report.md and the plots.")] = False,
 ) -> None:
-    """Run an experiment on a fresh fleet; exit 1 when its hypothesis did not hold."""
+    """Run an experiment on a fresh fleet; exit 1 when its hypothesis did not hold, 3 when a safety
+    violation happened that the hypothesis did not allow."""
     from chaos.experiment import load_experiment
     from common.scenario import ScenarioError
+    from deploy.loud import SAFETY_EXIT
 
     console, _ = _console()
     try:
@@ -362,7 +364,8 @@ def chaos_run(
         _fail(str(exc))
     base = out or Path("runs") / f"chaos-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     points = exp.points()
-    failed = []
+    failed: list[str] = []
+    unsafe: list[str] = []
     for point in points:
         run_dir = base if len(points) == 1 else base / point.name.replace("@", "_")
         try:
@@ -373,10 +376,28 @@ def chaos_run(
         print_verdict(report)
         if not report["chaos"].get("ok"):
             failed.append(point.name)
+        if report.get("fleet", {}).get("violations") and not violations_expected(point):
+            unsafe.append(point.name)
     if len(points) > 1:
         console.print(f"{len(points) - len(failed)} of {len(points)} runs held; folders under {base}")
+    if unsafe:
+        raise typer.Exit(SAFETY_EXIT)
     if failed:
         raise typer.Exit(1)
+
+
+def violations_expected(exp: Any) -> bool:
+    """Whether an experiment's hypothesis allows pairs below r_s (a ``min_separation_m`` number
+    below the scenario's r_s, or none at all): then its verdict, not the safety exit, decides."""
+    from common.scenario import resolve
+
+    bound = exp.hypothesis.min_separation_m
+    if bound is None:
+        return True
+    if bound == "r_s":
+        return False
+    sc = resolve(exp.scenario, Path(exp.scenario_file) if exp.scenario_file else None, None)
+    return float(bound) < sc.control.r_s
 
 
 # --------------------------------------------------------------------------- matrix

@@ -18,6 +18,7 @@ from rich.table import Table
 
 from common import scenario as scenario_mod
 from common.scenario import Scenario, ScenarioError
+from deploy.loud import SAFETY_EXIT, print_violations
 
 app = typer.Typer(
     help="NeuroTwin: neuromorphic digital-twin control of UAV fleets (cloud twin + spiking edge agents over Zenoh).",
@@ -99,9 +100,16 @@ def print_summary(report: dict, title: str) -> None:
     def m(x: float | None) -> str:
         return "none" if x is None else f"{x:.3f} m"
 
+    takeoff = f.get("takeoff_end_s")
     console.print(
-        f"min separation {m(f['min_separation_m'])} (violations {f['safety_violations']}), "
-        f"obstacle clearance {m(f['min_obstacle_clearance_m'])}, formation error {f['formation_error_m']:.3f} m\n"
+        f"take-off ended at {'never' if takeoff is None else f'{takeoff:.2f} s'} "
+        f"({f.get('pad_pairs_below_r_s', 0)} pad pairs below r_s); min separation after it "
+        f"{m(f.get('min_separation_after_takeoff_m'))} (violations {f['safety_violations']}); clearance: "
+        f"obstacles {m(f['min_obstacle_clearance_m'])}, walls {m(f.get('min_wall_clearance_m'))}, floor "
+        f"{m(f.get('min_floor_clearance_m'))}; max |u| {f.get('max_u_cloud', 0):.2f} (cloud) / "
+        f"{f.get('max_u_edge', 0):.2f} (edge) of {f.get('u_max', 0):g} m/s^2, max speed "
+        f"{f.get('max_speed', 0):.2f} of {f.get('v_max', 0):g} m/s\n"
+        f"formation error {f['formation_error_m']:.3f} m, "
         f"utilization mean {100 * f['utilization_mean']:.2f} %, compute saving vs ANN "
         f"{100 * f['compute_saving_vs_ann']:.1f} %, bandwidth {bw['bytes']} B in {bw['msgs']} msgs "
         f"(baseline {bw['baseline_bytes']} B): saving {100 * bw['saving']:.1f} %; wall {report['wall_s']:.2f} s"
@@ -109,9 +117,10 @@ def print_summary(report: dict, title: str) -> None:
 
 
 def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, quiet: bool,
-               run_dir: Path | None = None, make_report: bool = False) -> dict:
+               run_dir: Path | None = None, make_report: bool = False, exit_on_violation: bool = True) -> dict:
     """Build ``report.json`` from a sim or fleet result, write the run folder, print the summary;
-    with ``make_report`` also report.md and the plots (`render_report`)."""
+    with ``make_report`` also report.md and the plots (`render_report`). A safety violation is
+    printed in red and (``exit_on_violation``) ends the command with exit status 3 (deploy.loud)."""
     from deploy.runs import build_report, new_run_dir, write_run
     from deploy.sim import baseline_sizes
 
@@ -131,6 +140,8 @@ def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, q
     console.print(f"run folder: {run_dir}  (report: {path})")
     if make_report:
         render_report(run_dir)
+    if print_violations(err_console, report) and exit_on_violation:
+        raise typer.Exit(SAFETY_EXIT)
     return report
 
 
