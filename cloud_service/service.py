@@ -253,9 +253,9 @@ class CloudService(ServiceShell):
             if j == (0 if early else n - 1):
                 self._publish_edge_manifests(tick, members, ref_steps, early)
         self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent, ref_bytes))
-        # no tick queued after this one: the clock may be holding the next ones back to apply a
-        # process fault here (`deploy.fault_barrier`), so the record goes out before our manifest
-        if sum(r[2] for r in self._record) >= self._chunk_steps or not self._pending:
+        # the clock holds the next ticks back to apply a process fault here (`Tick.hold`): the
+        # record goes out before our manifest, so a kill takes nothing back
+        if sum(r[2] for r in self._record) >= self._chunk_steps or tick.hold:
             self.flush_record()
         # the whole manifest (and the clock's progress) only now: no edge waits for it, so it stays
         # off the critical path (the references -> edges) of a fixed-schedule batch

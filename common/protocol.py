@@ -699,7 +699,10 @@ class Tick(_Message):
     ``cloud_up`` says whether the cloud serves this tick (when False no edge waits for it).
     ``cloud_epoch`` counts the cloud's appearances the clock had seen (1: the first cloud, 2 after
     a restart; 0: not counted): an edge that has seen fewer waits for the cloud the clock saw
-    instead of flying on because it still thinks the cloud is gone.
+    instead of flying on because it still thinks the cloud is gone. ``hold``: the clock sends no
+    tick after this one until it has applied a process fault (a kill, pause or restart at a
+    defined point of the protocol): a service that finished this tick publishes what it holds
+    (record, flight log, checkpoint) before it says so.
     """
 
     seq: int
@@ -711,10 +714,11 @@ class Tick(_Message):
     active: tuple[int, ...] = ()
     cloud_up: bool = True
     cloud_epoch: int = 0
+    hold: bool = False
 
     @staticmethod
     def _check(seq: Any, step0: Any, n: Any, need_refs: Any, need_states: Any, stop: Any, active: Any,
-               cloud_up: Any, cloud_epoch: Any = 0) -> dict[str, Any]:
+               cloud_up: Any, cloud_epoch: Any = 0, hold: Any = False) -> dict[str, Any]:
         fields = {
             "seq": _int("seq", seq, 0),
             "step0": _int("step0", step0, 0),
@@ -724,6 +728,7 @@ class Tick(_Message):
             "stop": _bool("stop", stop),
             "cloud_up": _bool("cloud_up", cloud_up),
             "cloud_epoch": _int("cloud_epoch", cloud_epoch, 0),
+            "hold": _bool("hold", hold),
         }
         fields["active"] = _uav_ids("active", active)
         return fields
@@ -741,6 +746,7 @@ class Tick(_Message):
             "active": list(self.active),
             "cloud_up": self.cloud_up,
             "cloud_epoch": self.cloud_epoch,
+            "hold": self.hold,
         }
 
     def encode(self) -> bytes:
@@ -748,14 +754,14 @@ class Tick(_Message):
 
 
 _TICK_REQUIRED = ("seq", "step0", "n", "need_refs", "need_states", "stop")
-_TICK_OPTIONAL = ("active", "cloud_up", "cloud_epoch")
+_TICK_OPTIONAL = ("active", "cloud_up", "cloud_epoch", "hold")
 
 
 def _tick_of(m: dict) -> Tick:
     return Tick._from_checked(Tick._check(
         seq=m["seq"], step0=m["step0"], n=m["n"], need_refs=m["need_refs"], need_states=m["need_states"],
         stop=m["stop"], active=m.get("active", ()), cloud_up=m.get("cloud_up", True),
-        cloud_epoch=m.get("cloud_epoch", 0),
+        cloud_epoch=m.get("cloud_epoch", 0), hold=m.get("hold", False),
     ))
 
 

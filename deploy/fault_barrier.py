@@ -2,10 +2,10 @@
 
 A process fault due at step ``s`` is applied after batch ``j = barrier_index(batches, s)`` (the
 first batch ending at or after ``s``): the clock issues no tick past ``j`` until the fault is
-applied, waits until every service has finished tick ``j`` (`barrier_reached`: the cloud's
-manifest of ``j``, every member edge's acknowledgement of ``j``; a service that finds no tick
-queued after the one it finished publishes what it holds -- record, flight log, checkpoint --
-and says so), applies the fault, and waits until the launcher's liveliness view shows it
+applied (tick ``j`` says so: `common.protocol.Tick.hold`), waits until every service has
+finished tick ``j`` (`barrier_reached`: the cloud's manifest of ``j``, every member edge's
+acknowledgement of ``j``; a service finishing a hold tick first publishes what it holds --
+record, flight log, checkpoint), applies the fault, and waits until the launcher's liveliness view shows it
 (`settle`: a killed or paused process's tokens gone, a restarted or resumed one's back). Only then
 do the next ticks go out, carrying that view: every service sees the fault at the same step, in
 every run.

@@ -527,7 +527,8 @@ def run_fleet(
                         before = set(members_of[seq - 1]) if seq > 0 else set()
                         need = {u: seq - 1 for u in members if u in before}
                         ticks.append(protocol.Tick(seq=seq, step0=s0, n=sn, need_states=need, active=tuple(members),
-                                                   cloud_up=cloud_up, cloud_epoch=epoch))
+                                                   cloud_up=cloud_up, cloud_epoch=epoch, hold=seq == limit - 1
+                                                   and bool(faults)))
                         members_of.append(members)
                     if len(ticks) == len(batches) and not faults:  # the stop tick goes with the last bundle: the last
                         # batch is done when the edges' final flight-log chunks say so

@@ -442,14 +442,13 @@ class EdgeService(ServiceShell):
             if not self._cloud_gone:  # the clock's count for the cloud we see (we may have joined after a restart)
                 self._cloud_epoch = max(self._cloud_epoch, tick.cloud_epoch)
         self.step_batch(tick)
-        # no tick queued after this one: the clock may be holding the next ones back to apply a
-        # process fault here (`deploy.fault_barrier`); what we hold goes out, then our ack
-        idle = not self._pending
-        if idle:
+        # the clock holds the next ticks back to apply a process fault here (`Tick.hold`): what we
+        # hold goes out (checkpoint, flight log), then our ack, so a kill takes nothing back
+        if tick.hold:
             if self._writer is not None:
                 self._writer.flush()
             self.flush_log(min(self._step, self.scenario.steps))
-        if idle or not tick.cloud_up or self._cloud_gone:
+        if tick.hold or not tick.cloud_up or self._cloud_gone:
             self._ack(tick.seq)
         return True
 
