@@ -16,7 +16,9 @@ Rows (each with its goal or the anchor it is compared with):
   ``--repeat`` times (default 3; flock6 and deploy15 take turns, so a slow spell of the machine
   falls on both): a row shows the median, the start-up and stepping rows also the range, and the
   targets are judged on the median;
-- memory of one `EdgeCore` (tracemalloc).
+- memory of one `EdgeCore` (tracemalloc);
+- the control law alone (eq. 7-10) for 1000 UAVs, and a service's linger after the stop tick
+  (how soon a SIGTERM that landed on another thread ends it; how long it lasts without one).
 
 ``--quick`` skips the slow rows (1000 UAVs, N = 1000, the fleets); ``--fleet-only`` measures only
 the sims and the fleets; ``--json FILE`` saves every number. Timings are medians where a row
@@ -118,6 +120,63 @@ def cloud_steps(scenario: Scenario, steps: int) -> dict[str, float]:
         times.append(time.perf_counter() - t0)
     return {"plan_s": plan_s, "step_us": 1e6 * float(np.median(times)), "step_mean_us": 1e6 * float(np.mean(times)),
             "steps": steps}
+
+
+def control_law_time(n: int, repeats: int = 10) -> dict[str, float]:
+    """Best-of-``repeats`` ms of one `control_law` call (eq. 7-10) for ``n`` UAVs spread over a
+    50 m square at 5 m, near their targets, with flock6's gains and obstacles."""
+    from cloud_service.control import control_law
+
+    sc = load_builtin("flock6")
+    rng = np.random.default_rng(0)
+    p = np.c_[rng.random((n, 2)) * 50.0, np.full(n, 5.0)]
+    v = rng.normal(0.0, 0.3, (n, 3))
+    tg = p + rng.normal(0.0, 0.5, (n, 3))
+    control_law(p, v, tg, np.zeros(3), sc.control, sc.obstacles)  # warm-up (imports, k-d tree)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        control_law(p, v, tg, np.zeros(3), sc.control, sc.obstacles)
+        times.append(time.perf_counter() - t0)
+    return {"best_ms": 1e3 * min(times), "median_ms": 1e3 * float(np.median(times)), "n": n}
+
+
+def linger_times(signal_after_s: float = 0.2, linger_s: float = 0.35) -> dict[str, float]:
+    """A service's linger after the stop tick (`deploy.process._linger`): the ms from a SIGUSR1
+    delivered to another thread (its handler sets the stop, as SIGTERM's does) until the linger
+    returns, out of a 5 s linger; and how long a ``linger_s`` linger without a signal lasted."""
+    import signal
+    import threading
+
+    from deploy.process import _linger
+
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGUSR1, lambda *_: stop.set())
+    ready, done = threading.Event(), threading.Event()
+
+    def other() -> None:
+        ready.set()
+        done.wait(10)
+
+    t = threading.Thread(target=other, daemon=True)
+    t.start()
+    ready.wait(5)
+    sent: list[float] = []
+
+    def send() -> None:
+        sent.append(time.monotonic())
+        signal.pthread_kill(t.ident, signal.SIGUSR1)  # type: ignore[arg-type]
+
+    try:
+        threading.Timer(signal_after_s, send).start()
+        _linger(stop, seconds=5.0)
+        after_signal = time.monotonic() - sent[0] if sent else math.nan
+    finally:
+        done.set()
+        signal.signal(signal.SIGUSR1, previous)
+    t0 = time.monotonic()
+    _linger(threading.Event(), seconds=linger_s)
+    return {"signal_to_exit_ms": 1e3 * after_signal, "linger_s": time.monotonic() - t0, "planned_s": linger_s}
 
 
 def matlab_case_study_2() -> Scenario:
@@ -314,6 +373,12 @@ def run(quick: bool = False, progress=None, agents_per_process: int = 1,
                         r["wall_s"] < 2 if name == "flock6" else None))
         rows.append(Row("sim", f"{name} simulated s per wall s", r["sim_per_wall"], "x"))
     rows.append(Row("edge", "one EdgeCore (flock6, N=150), tracemalloc", edge_core_memory(), "kB"))
+    say("service linger")
+    lg = raw["linger"] = linger_times()
+    rows.append(Row("service", "linger: SIGTERM to another thread -> exit", lg["signal_to_exit_ms"], "ms",
+                    "< 1000 (a 5 s linger)", lg["signal_to_exit_ms"] < 1000))
+    rows.append(Row("service", f"linger of {lg['planned_s']:g} s without a signal lasted", lg["linger_s"], "s",
+                    f"{lg['planned_s']:g}-1.0", lg["planned_s"] <= lg["linger_s"] < 1.0))
 
     # fleet
     if not quick:
@@ -364,6 +429,9 @@ def _cloud_rows(rows: list[Row], raw: dict, quick: bool, say) -> None:
                         r["step_us"] <= 10_000 if sc.n_uavs >= 1000 else None))
         rows.append(Row("cloud", f"n={sc.n_uavs} ({name}), plan (Lloyd {sc.lloyd.samples} x {sc.lloyd.iterations})",
                         r["plan_s"], "s", "seconds" if sc.n_uavs >= 1000 else ""))
+    cl = raw["control_law_n1000"] = control_law_time(1000)
+    rows.append(Row("cloud", "n=1000, control law (eq. 7-10), best of 10", cl["best_ms"], "ms", "< 10",
+                    cl["best_ms"] < 10))
     say("cloud: the MATLAB case study 2 redone")
     mr = raw["matlab_cs2"] = matlab_row()
     rows.append(Row("cloud", "MATLAB cs2 redone: total (Lloyd + 1426 steps)", mr["total_s"], "s",

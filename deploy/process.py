@@ -17,6 +17,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from common import protocol
@@ -30,16 +31,20 @@ log = logging.getLogger("neurotwin")
 LINGER_S = 3.0
 
 
-def _linger(stop: threading.Event, seconds: float = LINGER_S) -> None:
-    """Wait ``seconds`` or until ``stop``, in short waits: Python runs a signal handler only in the
-    main thread, and a SIGTERM the kernel delivered to another thread (Zenoh's, a callback's) does
-    not interrupt a long wait there -- it was seen to keep an edge up for the whole linger."""
-    deadline = time.monotonic() + seconds
+LINGER_WAIT_S = 0.1  # the longest single wait of the linger (a signal's handler runs after it)
+
+
+def _linger(stop: threading.Event, seconds: float = LINGER_S, clock: Callable[[], float] = time.monotonic) -> None:
+    """Wait ``seconds`` or until ``stop``, in waits of at most `LINGER_WAIT_S`: Python runs a
+    signal handler only in the main thread, and a SIGTERM the kernel delivered to another thread
+    (Zenoh's, a callback's) does not interrupt a long wait there -- it was seen to keep an edge up
+    for the whole linger."""
+    deadline = clock() + seconds
     while not stop.is_set():
-        left = deadline - time.monotonic()
+        left = deadline - clock()
         if left <= 0:
             return
-        stop.wait(min(left, 0.1))
+        stop.wait(min(left, LINGER_WAIT_S))
 
 
 def _stop_on_signals() -> threading.Event:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 
 import numpy as np
 import pytest
@@ -271,16 +270,16 @@ def test_flock6_literal_profile_is_also_safe():
         assert min_pair_distance(p) >= sc.control.r_s
 
 
-def test_control_law_scales_to_1000_uavs():
+def test_control_law_at_1000_uavs_is_bounded_and_does_not_depend_on_the_order():
+    # its time at this size is a `neurotwin bench` row (cloud: control law, n=1000)
     rng = np.random.default_rng(0)
     n = 1000
     p = np.c_[rng.random((n, 2)) * 50.0, np.full(n, 5.0)]
     v = rng.normal(0.0, 0.3, (n, 3))
     tg = p + rng.normal(0.0, 0.5, (n, 3))
-    control_law(p, v, tg, np.zeros(3), CTRL, FLOCK.obstacles)
-    times = []
-    for _ in range(10):
-        t0 = time.perf_counter()
-        control_law(p, v, tg, np.zeros(3), CTRL, FLOCK.obstacles)
-        times.append(time.perf_counter() - t0)
-    assert min(times) < 0.010  # measured ~1 ms
+    u = control_law(p, v, tg, np.zeros(3), CTRL, FLOCK.obstacles)
+    assert u.shape == (n, 3) and np.isfinite(u).all()
+    assert np.linalg.norm(u, axis=1).max() <= CTRL.u_max + 1e-9
+    order = rng.permutation(n)  # the UAVs listed in another order: each gets the same command
+    u2 = control_law(p[order], v[order], tg[order], np.zeros(3), CTRL, FLOCK.obstacles)
+    np.testing.assert_allclose(u2, u[order], rtol=0, atol=1e-12)

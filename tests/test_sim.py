@@ -9,7 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from common.records import hold_coder
+from common.envelope import Envelope, fly_one
+from common.records import MODE_CODES, hold_coder
 from common.scenario import load_builtin
 from deploy.sim import baseline_sizes, run_sim
 
@@ -48,9 +49,22 @@ def test_record_is_complete_and_consistent(flock_short):
     rec = res.record
     for name in ("twin_p", "edge_p", "u", "u_hat", "targets"):
         assert np.isfinite(getattr(rec, name)).all(), name
-    # the edge flies its own double integrator: p[k+1] - p[k] = dt v[k] + dt^2/2 u_applied
     assert rec.spikes.sum() == sum(1 for _ in res.raster)
     assert (rec.spikes.sum(axis=0) > 0).all()
+
+
+def test_edge_flies_its_double_integrator_on_the_snn_output(flock_short):
+    # eq. 4-5 inside the envelope: from the logged state before step k and the SNN's output at k
+    # (the edge tracked throughout: no failsafe brake), one step gives the logged state after k
+    sc, res = flock_short
+    rec = res.record
+    assert (rec.mode == MODE_CODES["track"]).all()
+    env = Envelope.of(sc)
+    for k in range(sc.steps):
+        for i in range(sc.n_uavs):
+            p, v, _ = fly_one(rec.edge_p[k, i], rec.edge_v[k, i], rec.u_hat[k, i], sc.dt, env)
+            assert np.array_equal(p, rec.edge_p[k + 1, i]) and np.array_equal(v, rec.edge_v[k + 1, i]), (k, i)
+    assert not np.array_equal(rec.edge_p[1:], rec.edge_p[:-1])  # it moved
 
 
 def test_hold_coder_holds_last_sent_value():
