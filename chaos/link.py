@@ -41,6 +41,7 @@ from chaos.faults import PASS, ChaosError, Corrupt, Draw, Fate, corrupt_bytes
 from chaos.plan import ChaosPlan, FaultSpec, Reader, Window, fault_from_table, link_of_key
 from common import harness, protocol
 from common.protocol import ProtocolError
+from common.ratelog import RateLimitedLog
 from common.transport import Handler, LivelinessHandler, QueryHandler, Subscription, Token, Transport
 
 log = logging.getLogger("neurotwin.chaos")
@@ -82,6 +83,7 @@ class ChaosTransport:
         self._links: dict[str, Counter[str]] = {}
         self._fault_counts: dict[str, Counter[str]] = {}
         self._commands: list[str] = []
+        self._rejected = RateLimitedLog(log, f"chaos {role}: rejected command")
         self._max_seq: dict[str, int] = {}  # link -> highest seq decided (a put of one at or below: resent)
         self._incarnation = f"{time.time_ns():016x}-{os.getpid()}"  # sorts by start time
         self._report_seq = 0
@@ -346,6 +348,7 @@ class ChaosTransport:
         for sub in [*self._subs, *([self._tick_sub] if self._tick_sub is not None else [])]:
             _quietly(sub.undeclare)
         _quietly(self.publish_stats)
+        self._rejected.flush()
         if self._releaser is not None:
             self._releaser.join(timeout=1.0)
         self.inner.close()
@@ -402,7 +405,7 @@ class ChaosTransport:
         try:
             cmd = decode_command(payload)
         except ProtocolError as e:
-            log.warning("chaos %s: rejected command: %s", self.role, e)
+            self._rejected.add(e.field or "payload", str(e))
             return
         if cmd.roles and self.role not in cmd.roles:
             return

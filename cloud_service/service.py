@@ -53,7 +53,7 @@ class CloudService(ServiceShell):
 
     def __init__(self, transport: Transport, scenario: Scenario, fleet: str = "default", sender: str = "cloud",
                  fleet_key: bytes | None = None):
-        super().__init__(transport, fleet)
+        super().__init__(transport, fleet, "cloud", log)
         self.scenario = scenario
         self.sender = sender
         self.fleet_key = fleet_key  # set: every reference carries an HMAC (common.auth) the edges check
@@ -87,8 +87,7 @@ class CloudService(ServiceShell):
         batch = self.stats.decode(protocol.decode_state, payload, uav=uav)
         if batch is None or batch.uav > self.scenario.n_uavs:
             if batch is not None:
-                self.stats.reject(protocol.ProtocolError(f"no UAV {batch.uav} in the scenario", "uav"))
-            log.warning("rejected state on %s: %s", key, self.stats.last_error)
+                self.stats.reject(protocol.ProtocolError(f"no UAV {batch.uav} in the scenario", "uav"), "state")
             return
         with self._cond:
             per_uav = self._states.setdefault(batch.uav, {})

@@ -31,10 +31,13 @@ from dataclasses import dataclass
 from dataclasses import field as dc_field
 from functools import lru_cache
 from types import MappingProxyType
-from typing import Any, Self, TypeVar
+from typing import TYPE_CHECKING, Any, Self, TypeVar
 
 import msgpack
 import numpy as np
+
+if TYPE_CHECKING:
+    from common.ratelog import RateLimitedLog
 
 SCHEMA_VERSION = 1
 ROOT = "neurotwin"
@@ -909,29 +912,33 @@ class DecodeStats:
     """Counts accepted payloads and rejections by field, for services that must not raise.
 
     ``stats.decode(decode_reference, payload, uav=3)`` returns the message or None.
-    Thread-safe (Zenoh callbacks run on Zenoh's threads).
+    Thread-safe (Zenoh callbacks run on Zenoh's threads). ``log`` (a service's): every rejection
+    also goes to it, which writes them at a bounded rate (`common.ratelog`).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, log: RateLimitedLog | None = None) -> None:
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
         self.last_error: ProtocolError | None = None
+        self.log = log
         self._lock = threading.Lock()
 
     def decode(self, decoder: Callable[..., T], payload: bytes, **kwargs: Any) -> T | None:
         try:
             msg = decoder(payload, **kwargs)
         except ProtocolError as e:
-            self.reject(e)
+            self.reject(e, decoder.__name__.removeprefix("decode_"))
             return None
         with self._lock:
             self.accepted += 1
         return msg
 
-    def reject(self, err: ProtocolError) -> None:
+    def reject(self, err: ProtocolError, what: str = "") -> None:
         with self._lock:
             self.rejected[err.field] += 1
             self.last_error = err
+        if self.log is not None:
+            self.log.add(err.field or "payload", lambda: f"{what or 'message'}: {err}")
 
     @property
     def rejected_total(self) -> int:

@@ -28,6 +28,7 @@ from collections import deque
 
 from common import harness, protocol
 from common.protocol import DecodeStats
+from common.ratelog import RateLimitedLog
 from common.transport import Subscription, Token, Transport
 
 log = logging.getLogger("neurotwin.shell")
@@ -38,10 +39,11 @@ STALL_S = 0.2  # a tick not ready this long is handed to the blocking path (whic
 class ServiceShell:
     """Base of `CloudService` and `EdgeService`; subclasses implement `handle_tick`."""
 
-    def __init__(self, transport: Transport, fleet: str):
+    def __init__(self, transport: Transport, fleet: str, name: str = "service",
+                 logger: logging.Logger | None = None):
         self.t = transport
         self.fleet = fleet
-        self.stats = DecodeStats()
+        self.stats = DecodeStats(RateLimitedLog(logger or log, f"{name}: rejected"))
         self._cond = threading.Condition()
         self._pending: deque[protocol.Tick] = deque()  # lockstep: ticks not yet handled, in order
         self._heads: deque[int] = deque(maxlen=64)  # seqs of the first tick of the latest bundles received
@@ -141,3 +143,5 @@ class ServiceShell:
             sub.undeclare()
         if self._token is not None:
             self._token.undeclare()
+        if self.stats.log is not None:
+            self.stats.log.flush()

@@ -57,7 +57,7 @@ class EdgeService(ServiceShell):
                  core: EdgeCore | None = None, checkpoint: Path | None = None, fleet_key: bytes | None = None):
         if not 1 <= uav_id <= scenario.n_uavs:
             raise ValueError(f"--uav {uav_id}: the scenario has UAVs 1..{scenario.n_uavs}")
-        super().__init__(transport, fleet)
+        super().__init__(transport, fleet, f"uav {uav_id}", log)
         self.scenario = scenario
         self.uav = uav_id
         self.core = core or EdgeCore(scenario, uav_id, scenario.start_positions()[uav_id - 1])
@@ -116,17 +116,15 @@ class EdgeService(ServiceShell):
     def _on_ref(self, key: str, payload: bytes) -> None:
         ref = self.stats.decode(protocol.decode_reference, payload, uav=self.uav)
         if ref is None:
-            log.warning("uav %d: rejected reference: %s", self.uav, self.stats.last_error)
             return
         if self.fleet_key is not None:  # common.auth: only the cloud's signed, fresh references command us
             if not auth.verify(ref, self.fleet_key):
-                self.stats.reject(protocol.ProtocolError("missing or invalid HMAC (forged?)", "mac"))
-                log.warning("uav %d: rejected reference seq %d step %d: bad MAC", self.uav, ref.seq, ref.step)
+                self.stats.reject(protocol.ProtocolError(f"missing or invalid HMAC (forged?) on seq {ref.seq} step "
+                                                         f"{ref.step}", "mac"), "reference")
                 return
             why = self._replay.check(ref.seq, ref.step)
             if why is not None:
-                self.stats.reject(protocol.ProtocolError(why, "replay"))
-                log.warning("uav %d: rejected reference: %s", self.uav, why)
+                self.stats.reject(protocol.ProtocolError(why, "replay"), "reference")
                 with self._cond:
                     self._refused.add(ref.seq)
                     self._refused_steps.add(ref.step)
@@ -137,7 +135,7 @@ class EdgeService(ServiceShell):
             note = self._fates.get(ref.seq)
             if ref.step < self._step or (note is not None and note.fate == "delayed"):
                 if ref.seq <= self._last_ref_seq:
-                    self.stats.reject(protocol.ProtocolError("old reference (seq not newer)", "seq"))
+                    self.stats.reject(protocol.ProtocolError("old reference (seq not newer)", "seq"), "reference")
                     self._refused.add(ref.seq)  # a lockstep wait for this (delayed) reference is over
                     self._refused_steps.add(ref.step)
                 else:

@@ -208,11 +208,12 @@ def test_flood_leaves_flight_identical_and_is_counted(router, tmp_path):
     def on_batch(done: int, recorder) -> None:
         holder["recorder"] = recorder
         if not holder.get("started"):
-            holder["started"] = True
+            holder["started"] = time.monotonic()
             flood.thread.start()
         if done >= stop_at and not flood.stop.is_set():
             flood.stop.set()
             flood.thread.join(10)
+            holder["flood_s"] = time.monotonic() - holder["started"]
             time.sleep(1.0)
 
     try:
@@ -248,3 +249,10 @@ def test_flood_leaves_flight_identical_and_is_counted(router, tmp_path):
     assert ref_rejections >= hostile_refs
     assert by_field.get("rejected.mac", 0) >= flood.sent.get("ref/forged_mac", 0) + flood.sent.get("ref/unsigned", 0)
     assert result.timings["edge_rejected"] >= hostile_refs
+    # bounded logs: every rejection is counted (above), a few are logged in full, then one summary
+    # line per interval; an edge's log grows by well under 2 KB a second of flood (it was one
+    # line per rejected message: ~100 lines/s, 2.4 MB in 50 s)
+    flood_s = holder["flood_s"]
+    for i in range(1, sc.n_uavs + 1):
+        size = (tmp_path / "logs" / f"edge{i}.log").stat().st_size
+        assert size < 4096 + 2048 * flood_s, (i, size, flood_s)
