@@ -35,10 +35,13 @@ An experiment file (TOML)::
     param = "rate"
     values = [0.0, 0.1, 0.2]
 
-Recovery time (after each heal: a link fault's window end, a process restart or resume): the
-time from the heal until the twin-edge deviation and the tracking error are back within the
-hypothesis bounds and stay there for ``hold_s`` (or until the next fault, or the end of the run).
-`evaluate` checks the hypothesis on a run's report and `FlightRecord` and gives the verdict.
+Recovery time, per fault (after each heal: a link fault's window end, a process restart or
+resume): the time from the heal until every UAV the fault affected is recovered -- it has fresh
+references again (its edge tracks: a reference within the schedule's gap), and its twin-edge
+deviation and tracking error are known and within the hypothesis bounds (a step without data is
+not within them) -- and stays so for ``hold_s`` (or until the next fault of those UAVs, or the end
+of the run). A step when another fault of those UAVs is still on is not recovered. `evaluate`
+checks the hypothesis on a run's report and `FlightRecord` and gives the verdict.
 """
 
 from __future__ import annotations
@@ -55,12 +58,12 @@ import numpy as np
 
 from chaos.faults import KINDS, ChaosError
 from chaos.plan import ChaosPlan, Reader
-from common.records import FlightRecord
+from common.records import MODE_CODES, FlightRecord
 
 __all__ = ["ACTIONS", "Check", "Disturbance", "Experiment", "Heal", "Hypothesis", "ProcessFault", "Sweep",
            "Verdict", "builtin_names", "builtin_path", "chaos_section", "disturbances", "evaluate",
            "load_experiment", "loads_experiment", "merge_disturbances", "metric_series",
-           "recovery_times", "resolve_experiment"]
+           "recovered_mask", "recovery_times", "resolve_experiment", "uav_series"]
 
 ACTIONS = ("kill", "pause", "resume", "restart")
 _TARGET_RE = re.compile(r"^(cloud|router|edge:[1-9][0-9]{0,6})$")
@@ -317,23 +320,49 @@ def _check_process_sequence(processes: list[TimedProcessFault], where: str) -> N
 
 @dataclass(frozen=True)
 class Disturbance:
-    """A period ``[start, end)`` (steps) during which the fleet is disturbed; ``end`` None: never heals."""
+    """A period ``[start, end)`` (steps) during which the fleet is disturbed; ``end`` None: never
+    heals. ``uavs``: the UAVs it affects (None: every UAV)."""
 
     start: int
     end: int | None
     cause: str
+    uavs: frozenset[int] | None = None
+
+    def active(self, k: int) -> bool:
+        return self.start <= k and (self.end is None or k < self.end)
+
+    def affects(self, other: Disturbance) -> bool:
+        """Whether the two touch a common UAV."""
+        return self.uavs is None or other.uavs is None or bool(self.uavs & other.uavs)
 
 
 @dataclass(frozen=True)
 class Heal:
+    """One disturbance's heal and how long its UAVs took to be recovered (see `recovery_times`)."""
+
     step: int
     cause: str
-    recovery_steps: int | None  # None: never back within the bounds
+    recovery_steps: int | None  # None: not recovered (before the end, or before ``interrupted_by``)
+    uavs: tuple[int, ...] = ()
+    fresh_steps: int | None = None  # until every one of them had fresh references again (None: never)
+    interrupted_by: str | None = None  # the next disturbance of those UAVs began before they recovered
+
+
+def _target_uavs(t: Any) -> frozenset[int] | None:
+    """The UAVs a link fault's `chaos.plan.Target` touches (None: every UAV, or a key with a wildcard)."""
+    if t.key is not None:
+        m = re.search(r"(?:^|/)uav/([1-9][0-9]{0,6})/", t.key + "/")
+        key_uavs = None if m is None else frozenset({int(m.group(1))})
+        if t.uavs is not None and key_uavs is not None:
+            return t.uavs & key_uavs
+        return key_uavs if key_uavs is not None else t.uavs
+    return t.uavs
 
 
 def disturbances(plan: ChaosPlan, process_faults: Sequence[ProcessFault], steps: int) -> list[Disturbance]:
     """The disturbed periods of a run: each link fault's window (a plan in steps) and each process
-    outage (kill -> restart, pause -> resume, restart alone: a zero-length outage at its step)."""
+    outage (kill -> restart, pause -> resume, restart alone: a zero-length outage at its step), with
+    the UAVs each affects (an edge's fault its UAV, the cloud's and the router's every UAV)."""
     if plan.units != "steps":
         raise ChaosError("needs a plan in steps (ChaosPlan.in_units)", "units")
     out = []
@@ -342,19 +371,20 @@ def disturbances(plan: ChaosPlan, process_faults: Sequence[ProcessFault], steps:
         if start >= steps:
             continue
         end = None if f.window.end is None or f.window.end >= steps else int(f.window.end)
-        out.append(Disturbance(start, end, f"{f.model.kind} {f.id}"))
+        out.append(Disturbance(start, end, f"{f.model.kind} {f.id}", _target_uavs(f.target)))
     down: dict[str, ProcessFault] = {}
     for p in sorted(process_faults, key=lambda p: p.step):
+        uavs = None if p.uav is None else frozenset({p.uav})
         if p.action in ("kill", "pause"):
             down.setdefault(p.target, p)
         elif p.action in ("resume", "restart"):
             began = down.pop(p.target, None)
             start = began.step if began else p.step
             what = f"{began.action}+{p.action}" if began else p.action
-            out.append(Disturbance(start, p.step, f"{what} {p.target}"))
+            out.append(Disturbance(start, p.step, f"{what} {p.target}", uavs))
     for target, p in down.items():
         if p.target == "router" or p.target == "cloud" or p.action == "pause":
-            out.append(Disturbance(p.step, None, f"{p.action} {target}"))
+            out.append(Disturbance(p.step, None, f"{p.action} {target}", None if p.uav is None else frozenset({p.uav})))
     return sorted(out, key=lambda d: (d.start, d.cause))
 
 
@@ -365,7 +395,8 @@ def merge_disturbances(dist: Sequence[Disturbance]) -> list[Disturbance]:
         last = out[-1] if out else None
         if last is not None and (last.end is None or d.start <= last.end):
             end = None if last.end is None or d.end is None else max(last.end, d.end)
-            out[-1] = Disturbance(last.start, end, f"{last.cause} + {d.cause}")
+            uavs = None if last.uavs is None or d.uavs is None else last.uavs | d.uavs
+            out[-1] = Disturbance(last.start, end, f"{last.cause} + {d.cause}", uavs)
         else:
             out.append(d)
     return out
@@ -384,9 +415,9 @@ def _killed_uavs(process_faults: Sequence[ProcessFault]) -> dict[int, int]:
     return out
 
 
-def metric_series(record: FlightRecord, window_s: float,
-                  excluded: Mapping[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per step, over the UAVs: max twin-edge deviation (m) and max rolling RMS of |u - u_hat|
+def uav_series(record: FlightRecord, window_s: float,
+               excluded: Mapping[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per step and UAV (steps, n): the twin-edge deviation (m) and the rolling RMS of |u - u_hat|
     over ``window_s`` (NaN where no data). ``excluded`` maps UAV ids to the step from which they
     are left out (killed edges)."""
     dev = np.linalg.norm(record.edge_p - record.twin_p, axis=2)[: record.steps]  # (steps, n)
@@ -405,6 +436,14 @@ def metric_series(record: FlightRecord, window_s: float,
     num, den = c2[k + 1] - c2[lo], cc[k + 1] - cc[lo]
     with np.errstate(invalid="ignore", divide="ignore"):
         roll = np.sqrt(np.where(den > 0, num / np.maximum(den, 1), np.nan))
+    return dev, roll
+
+
+def metric_series(record: FlightRecord, window_s: float,
+                  excluded: Mapping[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per step, over the UAVs: max twin-edge deviation (m) and max rolling RMS of |u - u_hat|
+    over ``window_s`` (NaN where no data); see `uav_series`."""
+    dev, roll = uav_series(record, window_s, excluded)
     return _nanmax_rows(dev), _nanmax_rows(roll)
 
 
@@ -414,40 +453,65 @@ def _nanmax_rows(x: np.ndarray) -> np.ndarray:
     return np.where(finite.any(axis=1), out, np.nan)
 
 
-def _within(dev: np.ndarray, trk: np.ndarray, h: Hypothesis) -> np.ndarray:
-    ok = np.ones(len(dev), dtype=bool)
+def recovered_mask(dev: np.ndarray, trk: np.ndarray, mode: np.ndarray, h: Hypothesis) -> np.ndarray:
+    """Per step and UAV (steps, n): the UAV is recovered -- it has fresh references (its edge's
+    mode is ``track``: a reference came within the schedule's gap), and its deviation and
+    tracking error are known (no data is not within bounds) and within the hypothesis' bounds."""
+    ok = (mode == MODE_CODES["track"]) & np.isfinite(dev) & np.isfinite(trk)
     if h.max_deviation_m is not None:
-        ok &= ~(dev > h.max_deviation_m)  # NaN (no data) counts as within
+        ok &= dev <= h.max_deviation_m
     if h.max_tracking_error is not None:
-        ok &= ~(trk > h.max_tracking_error)
+        ok &= trk <= h.max_tracking_error
     return ok
 
 
-def recovery_times(dev: np.ndarray, trk: np.ndarray, dist: Sequence[Disturbance], h: Hypothesis,
-                   dt: float) -> list[Heal]:
-    """For each disturbance that heals: the steps from its heal until deviation and tracking error
-    are within the bounds and stay so for ``hold_s`` (or until the next disturbance or the end)."""
-    steps = len(dev)
-    ok = _within(dev, trk, h)
+def _first_run(good: np.ndarray, k0: int, stop: int, hold: int) -> int | None:
+    """The first k in [k0, stop) from which ``good`` holds for ``hold`` steps (or until ``stop``)."""
+    bad = np.flatnonzero(~good[k0:stop]) + k0
+    k = k0
+    while k < stop:
+        nxt = bad[np.searchsorted(bad, k):]
+        first_bad = int(nxt[0]) if len(nxt) else stop
+        if first_bad >= min(k + hold, stop):
+            return k
+        k = first_bad + 1
+    return None
+
+
+def recovery_times(ok: np.ndarray, dist: Sequence[Disturbance], h: Hypothesis, dt: float,
+                   fresh: np.ndarray | None = None, excluded: Mapping[int, int] | None = None) -> list[Heal]:
+    """Per disturbance that heals: the steps from its heal until every UAV it affects is recovered
+    (``ok``: `recovered_mask`, (steps, n)) and stays so for ``hold_s`` (or until the next disturbance
+    of those UAVs, or the end of the run). A step when another disturbance of those UAVs is still
+    on is not recovered. ``fresh`` (steps, n): the UAV has fresh references (for ``fresh_steps``);
+    ``excluded``: UAVs killed for good, from their step (not waited for)."""
+    steps, n = ok.shape
     hold = max(1, int(round(h.hold_s / dt)))
-    bad_idx = np.flatnonzero(~ok)
     heals = []
     for d in dist:
-        if d.end is None:
+        if d.end is None or d.end >= steps:
             continue
         h0 = d.end
-        later = [x.start for x in dist if x.start > h0]
-        stop = min(later) if later else steps
-        found = None
-        k = h0
-        while k < max(stop, h0 + 1) and k < steps:
-            nxt = bad_idx[np.searchsorted(bad_idx, k):]
-            first_bad = int(nxt[0]) if len(nxt) else steps
-            if first_bad >= min(k + hold, stop, steps):
-                found = k - h0
-                break
-            k = first_bad + 1
-        heals.append(Heal(h0, d.cause, found))
+        uavs = [u for u in (range(1, n + 1) if d.uavs is None else sorted(d.uavs))
+                if 1 <= u <= n and (excluded or {}).get(u, steps) > h0]
+        if not uavs:
+            continue
+        cols = [u - 1 for u in uavs]
+        good = ok[:, cols].all(axis=1)
+        others = [e for e in dist if e is not d and e.affects(d)]
+        for e in others:
+            if e.start < h0 and (e.end is None or e.end > h0):  # still on at the heal: not recovered meanwhile
+                good[h0: steps if e.end is None else e.end] = False
+        later = [e for e in others if e.start > h0 or (e.start == h0 and e.end == h0 and e.cause > d.cause)]
+        nxt = min(later, key=lambda e: e.start) if later else None
+        stop = nxt.start if nxt is not None else steps
+        found = _first_run(good, h0, max(stop, h0 + 1), hold)
+        fresh_at = None
+        if fresh is not None:
+            f = np.flatnonzero(fresh[h0:, cols].all(axis=1))
+            fresh_at = int(f[0]) if len(f) else None
+        heals.append(Heal(h0, d.cause, None if found is None else found - h0, tuple(uavs), fresh_at,
+                          nxt.cause if found is None and nxt is not None else None))
     return heals
 
 
@@ -484,7 +548,10 @@ class Verdict:
             "checks": [{"name": c.name, "bound": c.bound, "value": c.value, "ok": c.ok, "detail": c.detail}
                        for c in self.checks],
             "recovery": [{"heal_step": h.step, "heal_s": h.step * self.dt, "cause": h.cause,
-                          "recovery_s": None if h.recovery_steps is None else h.recovery_steps * self.dt}
+                          "recovery_s": None if h.recovery_steps is None else h.recovery_steps * self.dt,
+                          "uavs": list(h.uavs),
+                          "fresh_s": None if h.fresh_steps is None else h.fresh_steps * self.dt,
+                          "interrupted_by": h.interrupted_by}
                          for h in self.heals],
         }
 
@@ -509,10 +576,13 @@ def evaluate(hypothesis: Hypothesis, report: Mapping[str, Any], record: FlightRe
     (None: unknown, the check is reported but does not fail); ``expected``: every process name of the
     fleet (default: the keys of ``alive``)."""
     h, dt, steps = hypothesis, record.dt, record.steps
-    dist = merge_disturbances(disturbances(plan, process_faults, steps))
+    dist = disturbances(plan, process_faults, steps)
     killed = _killed_uavs(process_faults)
-    dev, trk = metric_series(record, h.window_s, killed)
-    heals = recovery_times(dev, trk, dist, h, dt)
+    dev_u, trk_u = uav_series(record, h.window_s, killed)
+    dev, trk = _nanmax_rows(dev_u), _nanmax_rows(trk_u)
+    mode = record.mode[:steps]
+    ok = recovered_mask(dev_u, trk_u, mode, h)
+    heals = recovery_times(ok, dist, h, dt, fresh=mode == MODE_CODES["track"], excluded=killed)
     checks: list[Check] = []
 
     if h.min_separation_m is not None:
@@ -531,12 +601,17 @@ def evaluate(hypothesis: Hypothesis, report: Mapping[str, Any], record: FlightRe
         checks.append(Check(name, bound, value, value is None or value <= bound,
                             f"steady state: {int(steady.sum())} of {steps} steps (outside faults and recovery)"))
     if h.max_recovery_s is not None:
-        times = [None if x.recovery_steps is None else x.recovery_steps * dt for x in heals]
-        never = [x.cause for x in heals if x.recovery_steps is None]
-        worst = None if never or not times else max(t for t in times if t is not None)
-        ok = not never and (worst is None or worst <= h.max_recovery_s)
-        detail = f"{len(heals)} heal(s)" + (f"; never recovered after {', '.join(never)}" if never else "")
-        checks.append(Check("max_recovery_s", h.max_recovery_s, worst, ok, detail))
+        bound = int(math.floor(h.max_recovery_s / dt + 1e-9))
+        times = [x.recovery_steps * dt for x in heals if x.recovery_steps is not None]
+        # not recovered by the end of the run, or by the next fault when that came later than the bound
+        never = [x.cause for x in heals if x.recovery_steps is None
+                 and (x.interrupted_by is None or _interruption(x, dist) > bound)]
+        unknown = [x.cause for x in heals if x.recovery_steps is None and x.cause not in never]
+        worst = None if never or not times else max(times)
+        passed = not never and (worst is None or worst <= h.max_recovery_s)
+        detail = (f"{len(heals)} heal(s)" + (f"; never recovered after {', '.join(never)}" if never else "")
+                  + (f"; cut short by the next fault (within the bound): {', '.join(unknown)}" if unknown else ""))
+        checks.append(Check("max_recovery_s", h.max_recovery_s, worst, passed, detail))
     if h.alive_at_end:
         on_purpose = _killed_on_purpose(process_faults)
         names = list(expected) or list(alive or {})
@@ -548,6 +623,11 @@ def evaluate(hypothesis: Hypothesis, report: Mapping[str, Any], record: FlightRe
                                 (f"dead: {', '.join(dead)}" if dead else "every process alive")
                                 + (f"; killed on purpose: {', '.join(sorted(on_purpose))}" if on_purpose else "")))
     return Verdict(tuple(checks), tuple(heals), dt)
+
+
+def _interruption(heal: Heal, dist: Sequence[Disturbance]) -> int:
+    """Steps from a heal to the start of the disturbance that cut its recovery short."""
+    return min((d.start for d in dist if d.cause == heal.interrupted_by), default=heal.step) - heal.step
 
 
 def _killed_on_purpose(process_faults: Sequence[ProcessFault]) -> set[str]:

@@ -3,6 +3,8 @@ time and the verdict on synthetic flight records."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -22,7 +24,7 @@ from chaos.experiment import (
 )
 from chaos.faults import ChaosError
 from chaos.plan import ChaosPlan
-from common.records import FlightRecord
+from common.records import MODE_CODES, FlightRecord
 
 DT = 0.01
 
@@ -156,7 +158,7 @@ def test_disturbances_from_link_and_process_faults() -> None:
            ProcessFault(500, "restart", "router"), ProcessFault(600, "kill", "edge:2")]
     d = disturbances(plan, pfs, 1000)
     assert d == [Disturbance(100, 200, "partition a"), Disturbance(300, 350, "kill+restart cloud"),
-                 Disturbance(400, 420, "pause+resume edge:1"), Disturbance(500, 500, "restart router"),
+                 Disturbance(400, 420, "pause+resume edge:1", frozenset({1})), Disturbance(500, 500, "restart router"),
                  Disturbance(900, None, "delay b")]
     merged = merge_disturbances([Disturbance(0, 10, "x"), Disturbance(5, 20, "y"), Disturbance(30, None, "z"),
                                  Disturbance(40, 50, "w")])
@@ -201,10 +203,65 @@ def test_recovery_time_is_heal_to_back_within_bounds() -> None:
     assert [(h.step, h.recovery_steps) for h in v.heals] == [(500, 60)]
     assert v.ok and v.word == "held"
     d = v.as_dict()
-    assert d["recovery"] == [{"heal_step": 500, "heal_s": 5.0, "cause": "partition cut", "recovery_s": 0.6}]
+    assert d["recovery"] == [{"heal_step": 500, "heal_s": 5.0, "cause": "partition cut", "recovery_s": 0.6,
+                              "uavs": [2], "fresh_s": 0.0, "interrupted_by": None}]
     assert {c["name"]: c["ok"] for c in d["checks"]} == {"min_separation_m": True, "max_deviation_m": True,
                                                          "max_tracking_error": True, "max_recovery_s": True,
                                                          "alive_at_end": True}
+
+
+def test_time_without_data_or_fresh_references_is_not_recovered() -> None:
+    # the cloud killed at 300 and restarted at 500: no u and no twin meanwhile; the edges brake in
+    # failsafe from 350 until the restarted cloud's first reference at 600, whose tracking error
+    # is far out until the SNN has caught up at 650
+    rec = synthetic()
+    rec.u[300:500] = np.nan
+    rec.twin_p[300:501] = np.nan
+    rec.mode[350:600] = MODE_CODES["failsafe"]
+    rec.u_hat[600:650] += 3.0
+    pfs = [ProcessFault(300, "kill", "cloud"), ProcessFault(500, "restart", "cloud")]
+    v = evaluate(HYP, REPORT, rec, r_s=0.5, plan=ChaosPlan(), process_faults=pfs)
+    (heal,) = v.heals
+    assert heal.fresh_steps == 100 and heal.uavs == (1, 2, 3)
+    # fresh at 600, but the 0.2 s rolling error is within 1.0 only from 650 + ~17 steps
+    assert 650 < 500 + heal.recovery_steps <= 670
+    assert not v.ok and [c.name for c in v.checks if not c.ok] == ["max_recovery_s"]  # 1.5-1.7 s > 1 s
+
+
+def test_recovery_per_fault_looks_at_the_uavs_it_affected() -> None:
+    rec = synthetic()
+    disturb(rec, 300, 500, 560, uav=2)
+    disturb(rec, 400, 700, 780, uav=3)
+    plan = ChaosPlan.loads('[[faults]]\nid = "a"\nkind = "partition"\nuav = 2\nstart = 300\nend = 500\n'
+                           '[[faults]]\nid = "b"\nkind = "partition"\nuav = 3\nstart = 400\nend = 700')
+    v = evaluate(HYP, REPORT, rec, r_s=0.5, plan=plan)
+    assert [(h.cause, h.step, h.recovery_steps, h.uavs) for h in v.heals] == [
+        ("partition a", 500, 60, (2,)), ("partition b", 700, 80, (3,))]
+
+
+def test_a_fault_still_on_at_the_heal_holds_the_recovery_back() -> None:
+    rec = synthetic()
+    disturb(rec, 300, 600, 660, uav=2)
+    plan = ChaosPlan.loads('[[faults]]\nid = "a"\nkind = "partition"\nuav = 2\nstart = 300\nend = 500\n'
+                           '[[faults]]\nid = "b"\nkind = "loss"\nrate = 0.5\nuavs = [1, 2]\nstart = 450\nend = 600')
+    v = evaluate(HYP, REPORT, rec, r_s=0.5, plan=plan)
+    assert [(h.cause, h.recovery_steps) for h in v.heals] == [("partition a", 160), ("loss b", 60)]
+
+
+def test_a_recovery_cut_short_by_the_next_fault() -> None:
+    rec = synthetic()
+    disturb(rec, 300, 520, 560, uav=2)  # still out when the next fault begins at 520
+    rec.u_hat[300:520, 1] -= 3.0  # undo part of disturb's error: only the deviation is out
+    plan = ChaosPlan.loads('[[faults]]\nid = "a"\nkind = "partition"\nuav = 2\nstart = 300\nend = 500\n'
+                           '[[faults]]\nid = "b"\nkind = "partition"\nuav = 2\nstart = 520\nend = 530')
+    v = evaluate(HYP, REPORT, rec, r_s=0.5, plan=plan)
+    a, b = v.heals
+    assert a.recovery_steps is None and a.interrupted_by == "partition b" and b.recovery_steps == 30
+    # 0.2 s to the next fault, within the 1 s bound: not known to be too slow, so not a failure
+    check = next(c for c in v.checks if c.name == "max_recovery_s")
+    assert check.ok and "cut short by the next fault (within the bound): partition a" in check.detail
+    late = evaluate(replace(HYP, max_recovery_s=0.1), REPORT, rec, r_s=0.5, plan=plan)
+    assert not next(c for c in late.checks if c.name == "max_recovery_s").ok
 
 
 def test_verdict_fails_on_slow_recovery_steady_state_excursion_and_separation() -> None:
