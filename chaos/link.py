@@ -34,8 +34,6 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 from chaos.commands import ChaosAck, ChaosCommand, ChaosStats, ack_key, cmd_key, decode_command, stats_key
 from chaos.faults import PASS, ChaosError, Corrupt, Draw, Fate, corrupt_bytes
 from chaos.plan import ChaosPlan, FaultSpec, Reader, Window, fault_from_table, link_of_key
@@ -49,7 +47,7 @@ log = logging.getLogger("neurotwin.chaos")
 MODES = ("lockstep", "realtime")
 REPORT_EVERY_S = 0.5  # realtime: a link with new counts reports them this often
 
-__all__ = ["MODES", "ChaosTransport", "replay_stats", "wrap"]
+__all__ = ["MODES", "ChaosTransport", "wrap"]
 
 
 class ChaosTransport:
@@ -136,8 +134,12 @@ class ChaosTransport:
             m = harness.decode_manifest(payload)
         except ProtocolError:
             return
+        self.advance(m.step0 + m.n - 1)
+
+    def advance(self, step: int) -> None:
+        """Lockstep: the sender reached ``step`` (a batch of its ended there): release what is due."""
         with self._lock:
-            self._release(self._advance(m.step0 + m.n - 1))
+            self._release(self._advance(step))
 
     def counts(self, link: str) -> dict[str, int]:
         with self._lock:
@@ -179,13 +181,27 @@ class ChaosTransport:
             return
         name, uav, kind = link
         seq, step = _seq_step(payload, uav, kind)
+        self._put_control(key, payload, name, uav, kind, seq, step, len(payload))
+
+    def account(self, key: str, seq: int, step: int, size: int) -> None:
+        """Decide, count and pass on a control-link message known by its ``seq``, ``step`` and
+        payload ``size`` only -- a recorded stream replayed (`chaos.accounting`): the same decisions
+        and counters as `put`, with zeros standing in for the payload."""
+        link = link_of_key(key)
+        if link is None:
+            raise ChaosError(f"not a control-link key ({key!r})", "key")
+        name, uav, kind = link
+        self._put_control(key, bytes(size), name, uav, kind, seq, step, size)
+
+    def _put_control(self, key: str, payload: bytes, name: str, uav: int, kind: str, seq: int | None, step: int,
+                     size: int) -> None:
         with self._lock:
             self._dirty = True
             c = self._links.setdefault(name, Counter())
             if seq is not None and seq <= self._max_seq.get(name, -1):
                 c["resent"] += 1  # decided before: the same fate, counted once
                 fate, corrupter = self._decide(name, uav, kind, seq, float(step) if self.mode == "lockstep"
-                                               else self.clock() - self.epoch, len(payload), count=False)
+                                               else self.clock() - self.epoch, size, count=False)
                 if fate.drop:
                     return
                 if fate.intact or fate.delay > 0:  # a resend is not held back again
@@ -212,7 +228,7 @@ class ChaosTransport:
                 t = float(step)
             else:
                 t = self.clock() - self.epoch
-            fate, corrupter = self._decide(name, uav, kind, seq, t, len(payload))
+            fate, corrupter = self._decide(name, uav, kind, seq, t, size)
             if fate.intact:
                 c["delivered"] += 1
                 self.inner.put(key, payload)
@@ -488,38 +504,3 @@ def wrap(inner: Transport, plan_path: str | Path | None, role: str, fleet: str =
     still listening for runtime commands). For the service processes (``--chaos-plan FILE``)."""
     plan = ChaosPlan.load(plan_path) if plan_path else ChaosPlan()
     return ChaosTransport(inner, plan, role, fleet, mode, dt=dt, epoch=epoch)
-
-
-def replay_stats(plan: ChaosPlan, ref_sent: np.ndarray, batches: list[tuple[int, int]],
-                 fleet: str = "default") -> dict:
-    """Per-link counters of a lockstep run, recomputed by replaying its control-link stream (a
-    reference where ``ref_sent[k, i]``, seqs counted per UAV; one telemetry per batch, seq = batch
-    index, step = the batch's last step) through a `ChaosTransport` on a `LocalBus`. Exact for a
-    plan-only run without process faults (decisions are pure functions of seed, link, seq and step);
-    an estimate otherwise. Returns `chaos.commands.merge_stats` output with ``source = "replay"``."""
-    from chaos.commands import merge_stats
-    from common.transport import LocalBus
-
-    bus = LocalBus()
-    clock = bus.transport()
-    ct = ChaosTransport(bus.transport(), plan, "replay", fleet, "lockstep", fate_notes=False, commands=False)
-    n_uavs = ref_sent.shape[1]
-    seqs = [0] * n_uavs
-    zero3 = np.zeros(3)
-    for j, (k0, n) in enumerate(batches):
-        clock.put(protocol.tick_key(fleet), protocol.Tick(seq=j, step0=k0, n=n).encode())
-        for k in range(k0, min(k0 + n, len(ref_sent))):
-            for i in np.flatnonzero(ref_sent[k]):
-                ref = protocol.Reference(uav=int(i) + 1, step=k, seq=seqs[i], u=zero3)
-                seqs[i] += 1
-                ct.put(protocol.ref_key(fleet, int(i) + 1), ref.encode())
-        for i in range(n_uavs):
-            tel = protocol.StateBatch(uav=i + 1, seq=j, step0=k0 + n - 1, n=1, p=np.zeros((2, 3)), v=np.zeros((2, 3)),
-                                      u_hat=np.zeros((1, 3)), spikes=np.zeros(1, dtype=np.int64))
-            ct.put(protocol.state_key(fleet, i + 1), tel.encode())
-    end = batches[-1][0] + batches[-1][1] if batches else 0
-    clock.put(protocol.tick_key(fleet), protocol.Tick(seq=len(batches), step0=end, n=0, stop=True).encode())
-    out = merge_stats([ct.stats()])
-    ct.close()
-    out["source"] = "replay"
-    return out

@@ -63,7 +63,7 @@ class CloudService(ServiceShell):
         self._given_up: set[int] = set()  # gone UAVs whose telemetry is no longer waited for (`_have`)
         self._record: list[tuple] = []  # batches not yet sent to the recorder
         # a chunk of the record stays well under the wire's 1 MiB payload limit (4 arrays of 3 floats per UAV)
-        self._chunk_steps = max(1, min(RECORD_CHUNK_STEPS, (512 * 1024) // (scenario.n_uavs * (4 * 3 * 8 + 1 + 4))))
+        self._chunk_steps = max(1, min(RECORD_CHUNK_STEPS, (512 * 1024) // (scenario.n_uavs * (4 * 3 * 8 + 1 + 4 + 8))))
         self._state_fates: dict[tuple[int, int], harness.FateNote] = {}
         self._need: Mapping[int, int] | None = None  # the telemetry the stepping thread waits for
         self._last_tick = -1
@@ -223,6 +223,7 @@ class CloudService(ServiceShell):
         twin_v = np.empty((n + 1, N, 3))
         sent = np.zeros((n, N), dtype=bool)
         ref_bytes = np.zeros((n, N), dtype=np.int32)
+        ref_seq = np.full((n, N), -1, dtype=np.int64)
         twin_p[0], twin_v[0] = core.twin.p, core.twin.v
         ref_steps: dict[int, list[int]] = {}
         # paper / periodic schedules send only at fixed steps and a batch never runs past the next
@@ -241,7 +242,8 @@ class CloudService(ServiceShell):
                     log.error("tick %d: a reference at step %d inside a fixed-schedule batch; not sent", tick.seq, k)
                     sent[j, i] = False
                     continue
-                payload = self._reference(int(i) + 1, k, core.take_ref_seq(int(i), k), cs.u[i])
+                ref_seq[j, i] = seq = core.take_ref_seq(int(i), k)
+                payload = self._reference(int(i) + 1, k, seq, cs.u[i])
                 ref_bytes[j, i] = len(payload)
                 outgoing.append((protocol.ref_key(self.fleet, int(i) + 1), payload))
                 ref_steps.setdefault(int(i) + 1, []).append(k)
@@ -251,7 +253,7 @@ class CloudService(ServiceShell):
                 self._put(key, payload)
             if j == (0 if early else n - 1):
                 self._publish_edge_manifests(tick, members, ref_steps, early)
-        self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent, ref_bytes))
+        self._record.append((tick.seq, tick.step0, n, u, targets, twin_p, twin_v, sent, ref_bytes, ref_seq))
         # the clock holds the next ticks back to apply a process fault here (`Tick.hold`): the
         # record goes out before our manifest, so a kill takes nothing back
         if sum(r[2] for r in self._record) >= self._chunk_steps or tick.hold:
@@ -298,7 +300,8 @@ class CloudService(ServiceShell):
             # each batch's row 0 is its re-anchored start state, as in the sim's record
             twin_p=np.concatenate([p[5][:-1] for p in parts] + [parts[-1][5][-1:]]),
             twin_v=np.concatenate([p[6][:-1] for p in parts] + [parts[-1][6][-1:]]),
-            sent=np.concatenate([p[7] for p in parts]), ref_bytes=np.concatenate([p[8] for p in parts]))
+            sent=np.concatenate([p[7] for p in parts]), ref_bytes=np.concatenate([p[8] for p in parts]),
+            ref_seq=np.concatenate([p[9] for p in parts]))
         self.t.put(harness.cloud_record_key(self.fleet), rec.encode())
 
     def run_realtime(self, stop: threading.Event) -> None:
@@ -340,12 +343,14 @@ class CloudService(ServiceShell):
             p_before, v_before = core.twin.p.copy(), core.twin.v.copy()
             cs = core.step(k)
             ref_bytes = np.zeros((1, sc.n_uavs), dtype=np.int32)
+            ref_seq = np.full((1, sc.n_uavs), -1, dtype=np.int64)
             for i in np.flatnonzero(cs.send):
-                payload = self._reference(int(i) + 1, k, core.take_ref_seq(int(i), k), cs.u[i])
+                ref_seq[0, i] = seq = core.take_ref_seq(int(i), k)
+                payload = self._reference(int(i) + 1, k, seq, cs.u[i])
                 ref_bytes[0, i] = len(payload)
                 self._put(protocol.ref_key(self.fleet, int(i) + 1), payload)
             self._record.append((k, k, 1, cs.u[None], cs.targets[None], np.stack([p_before, core.twin.p]),
-                                 np.stack([v_before, core.twin.v]), cs.send[None], ref_bytes))
+                                 np.stack([v_before, core.twin.v]), cs.send[None], ref_bytes, ref_seq))
             if len(self._record) >= self._chunk_steps:
                 self.flush_record()
         self.flush_record()

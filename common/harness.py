@@ -47,6 +47,7 @@ from common.protocol import (
 
 _F8 = np.dtype("<f8")
 _I4 = np.dtype("<i4")
+_I8 = np.dtype("<i8")
 _U1 = np.dtype("u1")
 MAX_STEPS_PER_BATCH = 10_000
 
@@ -135,7 +136,9 @@ class CloudRecord(_Message):
     ``twin_p``/``twin_v`` (n+1, uavs, 3): row 0 after re-anchoring at ``step0``, row j after step
     ``step0 + j - 1``; ``u``, ``targets`` (n, uavs, 3); ``sent`` (n, uavs) bool; ``ref_bytes``
     (n, uavs) the payload size of each reference sent (0: none) -- the recorder counts the
-    control link's cloud -> edge traffic from it rather than subscribing to every reference."""
+    control link's cloud -> edge traffic from it rather than subscribing to every reference;
+    ``ref_seq`` (n, uavs) the sequence number of each (-1: none), so the record holds the stream
+    the chaos links decided on (`chaos.link.replay_stats`)."""
 
     tick_seq: int
     step0: int
@@ -147,9 +150,11 @@ class CloudRecord(_Message):
     twin_v: np.ndarray
     sent: np.ndarray
     ref_bytes: np.ndarray | None = None  # None: (n, uavs) zeros
+    ref_seq: np.ndarray | None = None  # None: not sent (an older cloud)
 
     def encode(self) -> bytes:
         ref_bytes = np.zeros(np.shape(self.sent), _I4) if self.ref_bytes is None else self.ref_bytes
+        extra = {} if self.ref_seq is None else {"ref_seq": np.ascontiguousarray(self.ref_seq, _I8).tobytes()}
         return _pack({
             "v": SCHEMA_VERSION, "k": "cloud_record", "tick_seq": self.tick_seq, "step0": self.step0, "n": self.n,
             "uavs": self.uavs, "u": np.ascontiguousarray(self.u, _F8).tobytes(),
@@ -157,13 +162,13 @@ class CloudRecord(_Message):
             "twin_p": np.ascontiguousarray(self.twin_p, _F8).tobytes(),
             "twin_v": np.ascontiguousarray(self.twin_v, _F8).tobytes(),
             "sent": np.ascontiguousarray(self.sent, _U1).tobytes(),
-            "ref_bytes": np.ascontiguousarray(ref_bytes, _I4).tobytes(),
+            "ref_bytes": np.ascontiguousarray(ref_bytes, _I4).tobytes(), **extra,
         })
 
 
 def decode_cloud_record(payload: bytes) -> CloudRecord:
     m = _unpack(payload, "cloud_record", ("tick_seq", "step0", "n", "uavs", "u", "targets", "twin_p", "twin_v",
-                                          "sent", "ref_bytes"))
+                                          "sent", "ref_bytes"), ("ref_seq",))
     n = _int("n", m["n"], 0, MAX_STEPS_PER_BATCH)
     uavs = _int("uavs", m["uavs"], 1, MAX_UAV)
     return CloudRecord(
@@ -174,7 +179,14 @@ def decode_cloud_record(payload: bytes) -> CloudRecord:
         twin_v=_bin("twin_v", m["twin_v"], _F8, n + 1, uavs, 3),
         sent=_bin("sent", m["sent"], _U1, n, uavs).astype(bool),
         ref_bytes=_ref_bytes(_bin("ref_bytes", m["ref_bytes"], _I4, n, uavs)),
+        ref_seq=_ref_seq(_bin("ref_seq", m["ref_seq"], _I8, n, uavs)) if "ref_seq" in m else None,
     )
+
+
+def _ref_seq(a: np.ndarray) -> np.ndarray:
+    if a.size and a.min() < -1:
+        raise ProtocolError("entries must be sequence numbers >= 0, or -1 (none)", "ref_seq")
+    return a
 
 
 def _ref_bytes(a: np.ndarray) -> np.ndarray:
@@ -260,36 +272,51 @@ class EdgeLog(_Message):
     lockstep tick the edge had completed (-1: none, or realtime) -- the clock's progress when the
     cloud is down; ``tele_msgs``/``tele_bytes`` the control-link telemetry messages and payload
     bytes the edge put since its previous chunk (the recorder counts edge -> cloud traffic from
-    them rather than subscribing to every edge's telemetry)."""
+    them rather than subscribing to every edge's telemetry); ``tele_sizes`` (n,) the payload size
+    of the telemetry first put at each step (a batch's last step; 0: none; re-sends not counted),
+    so the record holds the stream the chaos links decided on."""
 
     batch: StateBatch
     modes: np.ndarray
     tick_seq: int = -1
     tele_msgs: int = 0
     tele_bytes: int = 0
+    tele_sizes: np.ndarray | None = None  # None: not sent (an older edge)
 
     @staticmethod
-    def _check(batch: Any, modes: Any, tick_seq: Any, tele_msgs: Any, tele_bytes: Any) -> dict[str, Any]:
+    def _check(batch: Any, modes: Any, tick_seq: Any, tele_msgs: Any, tele_bytes: Any,
+               tele_sizes: Any = None) -> dict[str, Any]:
         if not isinstance(batch, StateBatch):
             raise ProtocolError("must be a StateBatch", "batch")
+        if tele_sizes is not None:
+            tele_sizes = np.asarray(tele_sizes)
+            if tele_sizes.shape != (batch.n,) or (tele_sizes.size and (
+                    tele_sizes.dtype.kind not in "iu" or tele_sizes.min() < 0
+                    or tele_sizes.max() > MAX_PAYLOAD_BYTES)):
+                raise ProtocolError(f"must be {batch.n} payload sizes in [0, {MAX_PAYLOAD_BYTES}]", "tele_sizes")
+            tele_sizes = tele_sizes.astype(_I4, copy=False)
         return {"batch": batch, "modes": _modes(modes, batch.n), "tick_seq": _int("tick_seq", tick_seq, -1),
-                "tele_msgs": _int("tele_msgs", tele_msgs, 0), "tele_bytes": _int("tele_bytes", tele_bytes, 0)}
+                "tele_msgs": _int("tele_msgs", tele_msgs, 0), "tele_bytes": _int("tele_bytes", tele_bytes, 0),
+                "tele_sizes": tele_sizes}
 
     def encode(self) -> bytes:
+        extra = {} if self.tele_sizes is None else {
+            "tele_sizes": np.ascontiguousarray(self.tele_sizes, _I4).tobytes()}
         return _pack({"v": SCHEMA_VERSION, "k": "edge_log", "batch": self.batch.encode(),
                       "modes": self.modes.tobytes(), "tick_seq": self.tick_seq, "tele_msgs": self.tele_msgs,
-                      "tele_bytes": self.tele_bytes})
+                      "tele_bytes": self.tele_bytes, **extra})
 
 
 def decode_edge_log(payload: bytes, uav: int | None = None) -> EdgeLog:
     """Decode an `EdgeLog`; if ``uav`` is given, its batch must be that UAV's."""
-    m = _unpack(payload, "edge_log", ("batch", "modes", "tick_seq", "tele_msgs", "tele_bytes"))
+    m = _unpack(payload, "edge_log", ("batch", "modes", "tick_seq", "tele_msgs", "tele_bytes"), ("tele_sizes",))
     if not isinstance(m["batch"], bytes):
         raise ProtocolError("must be an encoded StateBatch (msgpack bin)", "batch")
     batch = decode_state(m["batch"], uav=uav)
+    sizes = _bin("tele_sizes", m["tele_sizes"], _I4, batch.n) if "tele_sizes" in m else None
     return EdgeLog._from_checked(EdgeLog._check(batch=batch, modes=_bin("modes", m["modes"], _U1, batch.n),
                                                 tick_seq=m["tick_seq"], tele_msgs=m["tele_msgs"],
-                                                tele_bytes=m["tele_bytes"]))
+                                                tele_bytes=m["tele_bytes"], tele_sizes=sizes))
 
 
 def _modes(x: Any, n: int) -> np.ndarray:

@@ -2,7 +2,9 @@
 
 A `FlightRecord` holds per-step arrays of one run, whoever produced it (the in-process sim or the
 fleet's recorder): twin and edge states, the cloud's ``u``, the SNN's ``u_hat``, spikes, which
-references were sent, and the edge's mode. `build_report` turns a record plus bandwidth counters
+references were sent, and the edge's mode; and the control-link stream itself (each reference's
+seq and payload size, each telemetry's size), on which a chaos run's fault counts are replayed
+(`chaos.link.replay_stats`). `build_report` turns a record plus bandwidth counters
 into the stable report dictionary. Both are pure; saving is `save_record` / `write_report`.
 """
 
@@ -43,6 +45,9 @@ class FlightRecord:
     spikes: np.ndarray = field(init=False)
     ref_sent: np.ndarray = field(init=False)
     mode: np.ndarray = field(init=False)
+    ref_seq: np.ndarray = field(init=False)  # (steps, n) seq of the reference sent at step k (-1: none)
+    ref_bytes: np.ndarray = field(init=False)  # (steps, n) its payload size (0: none)
+    state_bytes: np.ndarray = field(init=False)  # (steps, n) size of the telemetry of a batch whose last step is k
 
     def __post_init__(self) -> None:
         s, n = self.steps, self.n
@@ -56,8 +61,12 @@ class FlightRecord:
         self.spikes = np.zeros((s, n), dtype=np.int32)
         self.ref_sent = np.zeros((s, n), dtype=bool)
         self.mode = np.zeros((s, n), dtype=np.int8)
+        self.ref_seq = np.full((s, n), -1, dtype=np.int64)
+        self.ref_bytes = np.zeros((s, n), dtype=np.int32)
+        self.state_bytes = np.zeros((s, n), dtype=np.int32)
 
-    ARRAYS = ("twin_p", "twin_v", "edge_p", "edge_v", "u", "u_hat", "targets", "spikes", "ref_sent", "mode")
+    ARRAYS = ("twin_p", "twin_v", "edge_p", "edge_v", "u", "u_hat", "targets", "spikes", "ref_sent", "mode",
+              "ref_seq", "ref_bytes", "state_bytes")
 
 
 def save_record(record: FlightRecord, path: str | Path, raster: np.ndarray | None = None) -> None:
@@ -75,7 +84,8 @@ def load_record(path: str | Path) -> tuple[FlightRecord, np.ndarray | None]:
         n, steps = (int(x) for x in data["meta"])
         record = FlightRecord(n=n, steps=steps, dt=float(data["dt"]))
         for name in FlightRecord.ARRAYS:
-            setattr(record, name, data[name])
+            if name in data.files:  # an older record has no control-link stream: the defaults stay
+                setattr(record, name, data[name])
         raster = data["raster"] if "raster" in data.files else None
     return record, raster
 

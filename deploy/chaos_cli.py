@@ -251,8 +251,8 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
               quiet: bool = True, make_report: bool = False) -> dict[str, Any]:
     """Run one experiment point on a fresh fleet; returns its report (with the ``chaos`` section),
     written to ``run_dir/report.json``."""
-    from chaos.experiment import chaos_section, evaluate, resolve_experiment
-    from chaos.link import replay_stats
+    from chaos.accounting import count_differences, replay_stats
+    from chaos.experiment import ProcessFault, chaos_section, evaluate, resolve_experiment
     from common import protocol
     from common.clock import batch_plan
     from common.records import write_json_atomic
@@ -300,6 +300,10 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
         console.print(f"[red]{exp.name}: the fleet failed:[/] {error}")
         return report
     assert result is not None
+    applied = result.timings.get("process_faults") or []
+    runtime = result.timings.get("runtime_faults") or []
+    # what the faults did, twice: as the links counted it on the wire, and replayed from the record
+    replayed = replay_stats(plan, result.record, batch_plan(sc.schedule, sc.steps), applied, runtime)
     raw = result.timings.get("chaos_stats")
     if raw:
         from chaos.commands import ChaosStats, merge_stats
@@ -307,11 +311,16 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
         stats = merge_stats([ChaosStats(**s) if isinstance(s, dict) else s for s in raw])
         stats["source"] = "links"
     else:
-        stats = replay_stats(plan, result.record.ref_sent, batch_plan(sc.schedule, sc.steps))
+        stats = replayed
+    # the faults as the launcher applied them (at the end of the batch each was due in)
+    done = [ProcessFault(int(a["step"]), a["action"], a["target"]) for a in applied] or pfs
     alive = result.timings.get("alive_at_end") or seen.get("alive")
-    verdict = evaluate(exp.hypothesis, report, result.record, r_s=sc.control.r_s, plan=plan, process_faults=pfs,
+    verdict = evaluate(exp.hypothesis, report, result.record, r_s=sc.control.r_s, plan=plan, process_faults=done,
                        alive=alive, expected=names)
-    report["chaos"] = chaos_section(exp, plan, pfs, verdict, stats, sc.dt)
+    report["chaos"] = chaos_section(exp, plan, done, verdict, stats, sc.dt)
+    report["chaos"]["replay"] = {"faults": replayed["faults"], "totals": replayed["totals"],
+                                 "differences": count_differences(stats, replayed)}
+    report["chaos"]["replay"]["match"] = not report["chaos"]["replay"]["differences"]
     report["chaos"]["alive_source"] = "launcher" if result.timings.get("alive_at_end") else "liveliness at last batch"
     write_json_atomic(run_dir / "report.json", report)
     if make_report:

@@ -296,6 +296,8 @@ class FleetRecorder:
             rec.u_hat[k0:k0 + n, i] = b.u_hat
             rec.spikes[k0:k0 + n, i] = b.spikes
             rec.mode[k0:k0 + n, i] = chunk.modes
+            if chunk.tele_sizes is not None:
+                rec.state_bytes[k0:k0 + n, i] = chunk.tele_sizes
             self.counters.state_msgs[i] += chunk.tele_msgs  # edge -> cloud traffic, counted where it was sent
             self.counters.state_bytes[i] += chunk.tele_bytes
             self.log_steps[b.uav] += n
@@ -314,7 +316,10 @@ class FleetRecorder:
             rec.twin_p[k0:k0 + n + 1] = c.twin_p
             rec.twin_v[k0:k0 + n + 1] = c.twin_v
             rec.ref_sent[k0:k0 + n] = c.sent
+            if c.ref_seq is not None:
+                rec.ref_seq[k0:k0 + n] = c.ref_seq
             if c.ref_bytes is not None:  # cloud -> edge traffic, counted from what the cloud sent
+                rec.ref_bytes[k0:k0 + n] = c.ref_bytes
                 self.counters.ref_msgs += (c.ref_bytes > 0).sum(axis=0)
                 self.counters.ref_bytes += c.ref_bytes.sum(axis=0, dtype=np.int64)
             self.cloud_steps += n
@@ -718,5 +723,6 @@ def apply_process_fault(procs: ProcessGroup, argv: dict[str, list[str]], hosts: 
         if between is not None and alive:
             between()
         procs.start(name, argv[name])
+    uavs = sorted(int(t.split(":", 1)[1]) for t, host in hosts.items() if host == name and t.startswith("edge:"))
     return {"step": step, "planned_step": fault.step, "action": fault.action, "target": fault.target,
-            "t_s": time.time(), "was_alive": alive}
+            "uavs": uavs, "t_s": time.time(), "was_alive": alive}

@@ -111,6 +111,7 @@ def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | 
                     payload = (auth.sign(ref, fleet_key) if fleet_key is not None else ref).encode()
                     counters.ref_msgs[i] += 1
                     counters.ref_bytes[i] += len(payload)
+                    record.ref_seq[k, i], record.ref_bytes[k, i] = ref.seq, len(payload)
                     # the edge would decode exactly these float64 bits (tests/test_protocol.py)
                     last_ref_seq[i] = ref.seq
                     u_ref = ref.u
@@ -128,8 +129,10 @@ def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | 
                              record.u_hat[k0:end, i], record.spikes[k0:end, i], weight_updates=edge.snn.weight_updates,
                              mode=edge.mode, ref_seq=int(last_ref_seq[i]), rejected=0)
             state_seq[i] += 1
+            size = len(tele.encode())
             counters.state_msgs[i] += 1
-            counters.state_bytes[i] += len(tele.encode())
+            counters.state_bytes[i] += size
+            record.state_bytes[end - 1, i] = size
             reports[i] = tele
         if on_batch is not None:
             on_batch(k0 + nb, record)

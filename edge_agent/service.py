@@ -88,6 +88,7 @@ class EdgeService(ServiceShell):
         self._log_u_hat = np.zeros((steps, 3))
         self._log_spikes = np.zeros(steps, dtype=np.int64)
         self._log_modes = np.zeros(steps, dtype=np.uint8)
+        self._log_tele = np.zeros(steps, dtype=np.int32)  # payload size of the telemetry first put at a step
         self._log_from = 0  # first step not yet sent in a flight-log chunk
         self._log_seq = 0
         self._raster_steps: list[tuple[int, int]] = []  # (step, spikes) of every step with spikes
@@ -347,6 +348,7 @@ class EdgeService(ServiceShell):
             self._log_p[step0:end + 1], self._log_v[step0:end + 1] = p, v
             self._log_u_hat[step0:end], self._log_spikes[step0:end] = u_hat, spikes
             self._log_modes[step0:end] = modes
+            self._log_tele[end - 1] = len(payload)
             if end - self._log_from >= LOG_CHUNK_STEPS:
                 self.flush_log(end)
         if self._plant is not None:
@@ -392,7 +394,7 @@ class EdgeService(ServiceShell):
             msgs, size = self._tele_msgs, self._tele_bytes
             self._tele_msgs = self._tele_bytes = 0
         chunk = harness.EdgeLog(batch=steps, modes=self._log_modes[k0:end], tick_seq=self._done_tick,
-                                tele_msgs=msgs, tele_bytes=size)
+                                tele_msgs=msgs, tele_bytes=size, tele_sizes=self._log_tele[k0:end])
         self.t.put(harness.flight_log_key(self.fleet, self.uav), chunk.encode())
         self._log_seq += 1
         self._log_from = end

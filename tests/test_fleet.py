@@ -69,6 +69,9 @@ def test_fleet_matches_sim(fleet_and_sim):
         np.testing.assert_allclose(getattr(f, name), getattr(s, name), rtol=0, atol=1e-12, err_msg=name)
     assert np.array_equal(f.ref_sent, s.ref_sent)
     assert np.array_equal(f.mode, s.mode)  # per step, from the edges' flight logs
+    for name in ("ref_seq", "ref_bytes", "state_bytes"):  # the control-link stream, message by message
+        assert np.array_equal(getattr(f, name), getattr(s, name)), name
+    assert (f.ref_seq >= 0).sum() == f.ref_sent.sum() and (f.state_bytes > 0).any()
     assert fleet.neurons == sim.neurons and fleet.snn_ops == sim.snn_ops
     for name in ("ref_msgs", "ref_bytes", "state_msgs", "state_bytes"):
         assert np.array_equal(getattr(fleet.counters, name), getattr(sim.counters, name)), name
