@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -102,8 +103,53 @@ def _last_tick_end(transport: Any, fleet: str, wait_s: float) -> int | None:
     return max(seen) if seen else None
 
 
+def _live_fleet(transport: Any, fleet: str, wait_s: float = 0.5) -> tuple[list[int], bool]:
+    """The UAV ids whose edge's liveliness token is up, and whether the cloud's is (a short look)."""
+    from common import protocol
+
+    alive: set[str] = set()
+    lock = threading.Lock()
+
+    def on_change(key: str, up: bool) -> None:
+        with lock:
+            (alive.add if up else alive.discard)(key)
+
+    sub = transport.watch_liveliness(protocol.fleet_wildcard(fleet), on_change)
+    time.sleep(wait_s)
+    sub.undeclare()
+    with lock:
+        keys = set(alive)
+    uavs = sorted(u for u in (protocol.uav_id_from_key(k) for k in keys if k.endswith("/alive")) if u is not None)
+    return uavs, protocol.cloud_alive_key(fleet) in keys
+
+
+def check_against_fleet(uavs: list[int], roles: list[str], live: list[int], cloud_up: bool) -> str | None:
+    """Why a runtime command does not fit the live fleet (None: it does): a targeted UAV or a
+    ``--role`` that is not up. Pure."""
+    listed = ", ".join(map(str, live)) if live else "none"
+    unknown = sorted(set(uavs) - set(live))
+    if unknown:
+        return (f"--uav {', '.join(map(str, unknown))}: no such UAV in the running fleet "
+                f"(live UAVs: {listed})")
+    known = {f"edge{u}" for u in live} | ({"cloud"} if cloud_up else set())
+    bad = sorted(set(roles) - known)
+    if bad:
+        return f"--role {', '.join(bad)}: no such chaos link up (live: {', '.join(sorted(known)) or 'none'})"
+    return None
+
+
+def _target_uavs(uavs: list[int] | None, key: str | None) -> list[int]:
+    """The UAV ids a fault names: ``--uav`` and a concrete ``uav/<id>/...`` key."""
+    out = list(uavs or [])
+    if key:
+        parts = key.split("/")
+        if len(parts) >= 2 and parts[0] == "uav" and parts[1].isdigit():
+            out.append(int(parts[1]))
+    return out
+
+
 def _send_command(cmd_builder: Any, connect: str, fleet: str, at_step: int | None, ahead: int, timeout: float,
-                  now: bool) -> None:
+                  now: bool, uavs: list[int] | None = None, roles: list[str] | None = None) -> None:
     from chaos import commands as C
     from common.protocol import ProtocolError, validate_fleet
     from common.transport import ZenohTransport
@@ -119,6 +165,12 @@ def _send_command(cmd_builder: Any, connect: str, fleet: str, at_step: int | Non
         _fail(f"cannot connect to {connect}: {exc}", code=1)
     acks: list[C.ChaosAck] = []
     try:
+        live, cloud_up = _live_fleet(transport, fleet)  # refuse what does not fit the live fleet
+        if not live and not cloud_up:
+            _fail(f"no service of fleet {fleet!r} is up at {connect} (no liveliness token seen)", code=1)
+        why = check_against_fleet(uavs or [], roles or [], live, cloud_up)
+        if why is not None:
+            _fail(why)
         sub = transport.subscribe(C.ack_key(fleet), lambda k, p: _collect(acks, p))
         from_step = -1
         if at_step is not None:
@@ -217,7 +269,7 @@ def chaos_inject(
         return C.ChaosCommand(id=cid, op="inject", fault=table, from_step=from_step, units=units,
                               roles=tuple(role or ()))
 
-    _send_command(build, connect, fleet, at_step, ahead, timeout, now)
+    _send_command(build, connect, fleet, at_step, ahead, timeout, now, _target_uavs(uav, key), list(role or ()))
 
 
 @chaos_app.command("clear")
@@ -241,7 +293,7 @@ def chaos_clear(
         return C.ChaosCommand(id=cid, op="clear", ids=tuple(fault_id or ()), from_step=from_step,
                               roles=tuple(role or ()))
 
-    _send_command(build, connect, fleet, at_step, ahead, timeout, now)
+    _send_command(build, connect, fleet, at_step, ahead, timeout, now, roles=list(role or ()))
 
 
 # --------------------------------------------------------------------------- run

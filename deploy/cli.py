@@ -121,7 +121,7 @@ def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, q
     """Build ``report.json`` from a sim or fleet result, write the run folder, print the summary;
     with ``make_report`` also report.md and the plots (`render_report`). A safety violation is
     printed in red and (``exit_on_violation``) ends the command with exit status 3 (deploy.loud)."""
-    from deploy.runs import build_report, new_run_dir, write_run
+    from deploy.runs import build_report, new_run_dir, run_extras, write_run
     from deploy.sim import baseline_sizes
 
     t_rep = time.perf_counter()
@@ -131,7 +131,7 @@ def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, q
                           weight_updates=result.weight_updates, snn_ops=result.snn_ops,
                           ann_ops_per_step=result.ann_ops_per_step, ref_msgs=c.ref_msgs, ref_bytes=c.ref_bytes,
                           state_msgs=c.state_msgs, state_bytes=c.state_bytes, baseline_ref_bytes=ref_b,
-                          baseline_state_bytes=state_b, extra={"timings": dict(result.timings)})
+                          baseline_state_bytes=state_b, extra=run_extras(sc, result.timings))
     run_dir = run_dir or new_run_dir(out, sc, mode)
     report["timings"]["report_s"] = time.perf_counter() - t_rep
     path = write_run(run_dir, sc, result.record, result.raster, report)

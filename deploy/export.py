@@ -11,6 +11,7 @@ Foxglove schemas are named as Foxglove's own (``foxglove.PoseInFrame``, ``foxglo
 | ``/uav/<id>/control`` | neurotwin.Control | the cloud's u, the SNN's u_hat, error, reference sent, mode |
 | ``/uav/<id>/spikes`` | neurotwin.Spikes | spike count and the neurons that fired |
 | ``/scene`` | foxglove.SceneUpdate | obstacles, region Q, formation targets (every ``scene_every`` steps) |
+| ``/chaos/faults`` | neurotwin.ChaosFault | each fault's start and end: planned, process, or injected at runtime |
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.report import Run, load_run
+from deploy.report import Run, faults, load_run
 
 FRAME = "world"
 MODES = {0: "track", 1: "hold", 2: "failsafe", 3: "down"}
@@ -69,7 +70,12 @@ CONTROL = {"title": "neurotwin.Control", "type": "object", "properties": {
 SPIKES = {"title": "neurotwin.Spikes", "type": "object", "properties": {
     "timestamp": _TIME, "step": {"type": "integer"}, "uav": {"type": "integer"}, "count": {"type": "integer"},
     "neurons": _ARRAY_OF({"type": "integer"})}}
-SCHEMAS = {s["title"]: s for s in (POSE_IN_FRAME, POSES_IN_FRAME, SCENE_UPDATE, CONTROL, SPIKES)}
+CHAOS_FAULT = {"title": "neurotwin.ChaosFault", "type": "object", "properties": {
+    "timestamp": _TIME, "event": {"type": "string", "enum": ["start", "end"]}, "kind": {"type": "string"},
+    "source": {"type": "string", "enum": ["plan", "process", "runtime"]}, "id": {"type": "string"},
+    "target": {"type": "string"}, "start_s": {"type": "number"}, "end_s": {"type": "number"},
+    "params": {"type": "object"}}}
+SCHEMAS = {s["title"]: s for s in (POSE_IN_FRAME, POSES_IN_FRAME, SCENE_UPDATE, CONTROL, SPIKES, CHAOS_FAULT)}
 
 # --------------------------------------------------------------------------- messages (pure)
 
@@ -119,6 +125,20 @@ def scene_update(run: Run, step: int, static: bool) -> dict[str, Any]:
     return {"deletions": [], "entities": ents}
 
 
+def fault_events(run: Run) -> list[tuple[float, dict[str, Any]]]:
+    """``(t, message)`` of every fault's start and end (`deploy.report.faults`), in time order;
+    a runtime fault carries its parameters from the report's ``runtime_faults``."""
+    params = {r.get("id"): r.get("params") or {} for r in run.report.get("runtime_faults") or []
+              if isinstance(r, dict)}
+    out = []
+    for f in faults(run.report):
+        base = {"kind": f.kind, "source": f.source, "id": f.id, "target": f.target, "start_s": f.start_s,
+                "end_s": f.end_s, "params": params.get(f.id, {}) if f.source == "runtime" else {}}
+        out.append((f.start_s, {"timestamp": stamp(f.start_s), "event": "start", **base}))
+        out.append((f.end_s, {"timestamp": stamp(f.end_s), "event": "end", **base}))
+    return sorted(out, key=lambda e: (e[0], e[1]["event"] == "start"))
+
+
 # --------------------------------------------------------------------------- writer
 
 
@@ -154,6 +174,8 @@ def export_mcap(run_dir: str | Path, path: str | Path | None = None, stride: int
         fleet_twin = channel("/fleet/twin_poses", "foxglove.PosesInFrame")
         fleet_edge = channel("/fleet/edge_poses", "foxglove.PosesInFrame")
         scene = channel("/scene", "foxglove.SceneUpdate")
+        events = fault_events(run)
+        chaos_ch = channel("/chaos/faults", "neurotwin.ChaosFault") if events else None
         seq = 0
 
         def put(chan: int, t: float, msg: dict[str, Any]) -> None:
@@ -165,6 +187,10 @@ def export_mcap(run_dir: str | Path, path: str | Path | None = None, stride: int
 
         for k in range(0, rec.steps + 1, stride):
             t = k * rec.dt
+            while events and (events[0][0] <= t or k + stride > rec.steps):
+                te, msg = events.pop(0)
+                assert chaos_ch is not None
+                put(chaos_ch, te, msg)
             if k % scene_every == 0 or k == 0:
                 put(scene, t, scene_update(run, k, static=(k == 0)))
             for side, p_arr, v_arr, fleet_ch in (("twin", rec.twin_p, rec.twin_v, fleet_twin),

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from chaos.experiment import ProcessFault
+from chaos.runtime import RuntimeLog
 from common import auth, harness, protocol
 from common.clock import batch_plan
 from common.protocol import DecodeStats
@@ -226,6 +227,7 @@ class FleetRecorder:
         self.alive_changes = 0  # liveliness events seen (the clock looks for dead processes on a change)
         self.alive_before_router: set[str] = set()
         self.chaos_stats: dict[tuple[str, str], Any] = {}  # (role, incarnation) -> newest chaos.commands.ChaosStats
+        self.runtime = RuntimeLog()  # runtime chaos commands (chaos inject / clear) and the links' answers
         self.log_steps: dict[int, int] = {i: 0 for i in range(1, n + 1)}  # steps of flight log received
         self.cloud_steps = 0  # steps of cloud record received
         self.cloud_last = 0  # the end step of the newest cloud-record chunk
@@ -242,6 +244,8 @@ class FleetRecorder:
             transport.subscribe(harness.cloud_record_key(fleet), self._on_cloud_record),
             transport.subscribe(harness.edge_summary_key(fleet, "*"), self._on_summary),
             transport.subscribe(protocol.chaos_key(fleet, "stats", "*"), self._on_chaos_stats),
+            transport.subscribe(protocol.chaos_key(fleet, "cmd"), self._on_chaos_command),
+            transport.subscribe(protocol.chaos_key(fleet, "ack", "*"), self._on_chaos_ack),
             transport.watch_liveliness(protocol.fleet_prefix(fleet) + "/**", self._on_alive),
         ]
 
@@ -336,6 +340,20 @@ class FleetRecorder:
                 if old is None or stats.seq >= old.seq:
                     self.chaos_stats[(stats.role, stats.incarnation)] = stats
                 self.cond.notify_all()
+
+    def _on_chaos_command(self, key: str, payload: bytes) -> None:
+        from chaos.commands import decode_command
+
+        cmd = self.stats.decode(decode_command, payload)
+        if cmd is not None:
+            self.runtime.command(cmd, self.steps_done, time.time())
+
+    def _on_chaos_ack(self, key: str, payload: bytes) -> None:
+        from chaos.commands import decode_ack
+
+        ack = self.stats.decode(decode_ack, payload)
+        if ack is not None:
+            self.runtime.ack(ack)
 
     def _on_summary(self, key: str, payload: bytes) -> None:
         s = self.stats.decode(harness.decode_edge_summary, payload)
@@ -656,7 +674,7 @@ def run_fleet(
         ann_ops_per_step=[by_id[u].ann_ops_per_step if u in by_id else 0 for u in ids],
         timings={"startup_s": t_start, "stepping_s": t_step, "rejected": recorder.stats.rejected_total,
                  "edge_rejected": sum(s.rejected for s in sums), "process_faults": applied,
-                 "alive_at_end": alive_at_end,
+                 "alive_at_end": alive_at_end, "runtime_faults": recorder.runtime.entries(),
                  "chaos_stats": [_stats_dict(recorder.chaos_stats[r]) for r in sorted(recorder.chaos_stats)]},
     )
 

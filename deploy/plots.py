@@ -221,14 +221,15 @@ def plot_spikes_table(run: R.Run, path: Path) -> Path:
 
 def _fault_axis(ax: Any, faults: Sequence[R.Fault], t_end: float) -> None:
     kinds = sorted({f.kind for f in faults})
-    lanes = sorted({(f.kind, f.target) for f in faults})
-    for j, (kind, target) in enumerate(lanes):
+    lanes = sorted({(f.kind, f.target, f.source) for f in faults})
+    for j, (kind, target, source) in enumerate(lanes):
         for f in faults:
-            if (f.kind, f.target) == (kind, target):
+            if (f.kind, f.target, f.source) == (kind, target, source):  # injected at runtime: hatched
                 ax.barh(j, max(f.end_s - f.start_s, t_end * 0.002), left=f.start_s, height=0.6,
-                        color=FAULT_COLORS[kinds.index(kind) % len(FAULT_COLORS)])
+                        color=FAULT_COLORS[kinds.index(kind) % len(FAULT_COLORS)],
+                        hatch="//" if source == "runtime" else None, edgecolor="k" if source == "runtime" else None)
     ax.set_yticks(range(len(lanes)))
-    ax.set_yticklabels([f"{k} {t}" for k, t in lanes], fontsize=7)
+    ax.set_yticklabels([f"{k} {t}" + (" (runtime)" if src == "runtime" else "") for k, t, src in lanes], fontsize=7)
     ax.set_ylim(-0.7, max(len(lanes), 1) - 0.3)
     ax.set_ylabel("faults")
 
@@ -240,7 +241,8 @@ def plot_safety(run: R.Run, path: Path) -> Path:
     clearance = R.obstacle_clearance(rec.edge_p, run.scenario)
     fl = R.faults(run.report)
     panels = ["dev", "sep"] + (["clr"] if clearance is not None else []) + (["faults"] if fl else [])
-    ratios = [3 if p != "faults" else max(1.0, 0.35 * len({(f.kind, f.target) for f in fl})) for p in panels]
+    ratios = [3 if p != "faults" else max(1.0, 0.35 * len({(f.kind, f.target, f.source) for f in fl}))
+              for p in panels]
     fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.6 * len(panels) + 0.5), sharex=True,
                              gridspec_kw={"height_ratios": ratios})
     axes = np.atleast_1d(axes)

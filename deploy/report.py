@@ -195,21 +195,31 @@ def link_series(run: Run) -> LinkSeries:
 
 @dataclass(frozen=True)
 class Fault:
-    """One injected fault of a chaos run, for the timeline."""
+    """One fault of a run, for the timeline: planned (a chaos experiment's link fault), a process
+    fault, or injected at runtime (``neurotwin chaos inject``)."""
 
     kind: str
     start_s: float
     end_s: float
     target: str
+    source: str = "plan"  # plan | process | runtime
+    id: str = ""
 
 
 def faults(report: dict[str, Any]) -> list[Fault]:
-    """The ``chaos.faults`` of a report (empty for sim/fleet runs or a malformed section)."""
+    """The faults of a report: ``chaos.faults`` (a chaos run's planned and process faults) and the
+    top-level ``runtime_faults`` (injects, any fleet run); empty when there are none or the
+    sections are malformed."""
     chaos = report.get("chaos")
     items = chaos.get("faults", []) if isinstance(chaos, dict) else []
+    runtime = report.get("runtime_faults", [])
     out = []
     duration = report.get("steps", 0) * report.get("dt", 0.0)
-    for f in items if isinstance(items, list) else []:
+    tagged = [(f, "plan" if isinstance(f, dict) and "id" in f else "process")
+              for f in (items if isinstance(items, list) else [])]
+    tagged += [(f, "runtime") for f in (runtime if isinstance(runtime, list) else [])
+               if isinstance(f, dict) and f.get("op") == "inject" and f.get("start_s") is not None]
+    for f, source in tagged:
         if not isinstance(f, dict):
             continue
         try:
@@ -222,8 +232,31 @@ def faults(report: dict[str, Any]) -> list[Fault]:
         if isinstance(target, (list, tuple)):
             target = ",".join(str(x) for x in target)
         out.append(Fault(kind=str(f.get("kind", "fault")), start_s=start, end_s=max(end, start),
-                         target=str(target)))
+                         target=str(target), source=source, id=str(f.get("id", ""))))
     return out
+
+
+def runtime_table(report: dict[str, Any]) -> str | None:
+    """report.md's table of the runtime faults (None: there were none)."""
+    rows = report.get("runtime_faults")
+    if not isinstance(rows, list) or not rows:
+        return None
+    out = []
+    for r in rows:
+        if not isinstance(r, dict):
+            continue
+        params = ", ".join(f"{k} {v}" for k, v in (r.get("params") or {}).items()) or "-"
+        when = "-" if r.get("t_s") is None else f"{r['t_s']:g} s (step {r.get('from_step')})"
+        window = "-" if r.get("start_s") is None else (
+            f"{r['start_s']:g}-" + ("end" if r.get("end_s") is None else f"{r['end_s']:g}"))
+        answers = f"{len(r.get('roles_ok') or [])} ok" + (
+            f", refused by {', '.join(sorted(r['refused']))}" if r.get("refused") else "") + (
+            f", late at {', '.join(r['late'])}" if r.get("late") else "")
+        counts = ", ".join(f"{k} {v}" for k, v in (r.get("counts") or {}).items() if v) or "-"
+        out.append([r.get("id", "?"), r.get("op", "?"), r.get("kind", "?"), params, r.get("target", "-"), when,
+                    window, answers, counts])
+    return md_table(["id", "op", "kind", "parameters", "target", "applied from", "window s", "links", "counts"],
+                    out)
 
 
 # --------------------------------------------------------------------------- SNN timing
@@ -467,11 +500,15 @@ def build_markdown(run: Run, uav: int, figures: Sequence[str] = (), timing: dict
     if timing is not None:
         out += ["### SNN time per step (measured)", "", timing_section(timing), ""]
     fl = faults(rep)
-    if "chaos" in rep:
+    rt = runtime_table(rep)
+    if "chaos" in rep or rt is not None:
         out += ["## Chaos faults", ""]
-        out += [md_table(["kind", "start s", "end s", "target"],
-                         [[f.kind, f"{f.start_s:g}", f"{f.end_s:g}", f.target] for f in fl]) if fl
-                else "No faults listed.", ""]
+        out += [md_table(["kind", "source", "id", "start s", "end s", "target"],
+                         [[f.kind, f.source, f.id or "-", f"{f.start_s:g}", f"{f.end_s:g}", f.target] for f in fl])
+                if fl else "No faults listed.", ""]
+        if rt is not None:
+            out += ["### Injected at runtime", "", "`neurotwin chaos inject` / `clear` during the run, as the "
+                    "launcher heard them and the chaos links answered.", "", rt, ""]
     if figures:
         out += ["## Figures", ""]
         out += [f"![{Path(f).stem}]({Path(f).name})" for f in figures]

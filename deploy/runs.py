@@ -35,4 +35,19 @@ def write_run(run_dir: Path, scenario: Scenario, record: FlightRecord, raster: n
     return path
 
 
-__all__ = ["build_report", "new_run_dir", "write_run"]
+def run_extras(scenario: Scenario, timings: dict[str, Any]) -> dict[str, Any]:
+    """The report's extra top-level sections of a fleet result: ``timings``, and (when any were
+    injected) ``runtime_faults`` -- each runtime chaos command with its time, target, parameters,
+    the links' answers and its counters (`chaos.runtime.runtime_rows`)."""
+    out: dict[str, Any] = {"timings": dict(timings)}
+    entries = timings.get("runtime_faults")
+    if entries:
+        from chaos.commands import ChaosStats, merge_stats
+        from chaos.runtime import runtime_rows
+
+        stats = merge_stats([ChaosStats(**s) for s in timings.get("chaos_stats") or []])
+        out["runtime_faults"] = runtime_rows(entries, scenario.dt, scenario.steps, stats["faults"])
+    return out
+
+
+__all__ = ["build_report", "new_run_dir", "run_extras", "write_run"]

@@ -15,6 +15,7 @@ from chaos.link import ChaosTransport
 from chaos.matrix import matrix_markdown, matrix_row, write_matrix
 from common import protocol as P
 from common.transport import ZenohTransport, free_loopback_port
+from deploy.chaos_cli import check_against_fleet
 from deploy.cli import app
 from tests import helpers
 
@@ -71,11 +72,27 @@ def zenoh_router():
         helpers.stop_process(proc, grace_s=10)
 
 
+def test_runtime_commands_are_checked_against_the_live_fleet() -> None:
+    assert check_against_fleet([2], ["cloud", "edge2"], [1, 2, 3], True) is None
+    why = check_against_fleet([999, 2], [], [1, 2, 3], True)
+    assert why == "--uav 999: no such UAV in the running fleet (live UAVs: 1, 2, 3)"
+    assert "--role edge7" in check_against_fleet([], ["edge7"], [1, 2], True)
+    assert "(live: edge1)" in check_against_fleet([], ["cloud"], [1], False)
+
+
 @pytest.mark.integration
 def test_inject_and_clear_over_zenoh(zenoh_router: str) -> None:
     cloud = ChaosTransport(ZenohTransport.connect([zenoh_router], connect_timeout_ms=5000), None, "cloud")
     edge = ChaosTransport(ZenohTransport.connect([zenoh_router], connect_timeout_ms=5000), None, "edge1")
+    tokens = [cloud.declare_token(P.cloud_alive_key("default")), edge.declare_token(P.uav_alive_key("default", 1))]
     try:
+        res = runner.invoke(app, ["chaos", "inject", "partition", "--uav", "999", "--connect", zenoh_router,
+                                  "--timeout", "1.0"])
+        assert res.exit_code == 2 and "no such UAV in the running fleet (live UAVs: 1)" in res.output
+        assert not cloud.faults and not edge.faults  # refused before anything was sent
+        res = runner.invoke(app, ["chaos", "inject", "loss", "--rate", "0.1", "--role", "edge4", "--connect",
+                                  zenoh_router, "--timeout", "1.0"])
+        assert res.exit_code == 2 and "--role edge4" in res.output
         res = runner.invoke(app, ["chaos", "inject", "partition", "--uav", "1", "--duration", "100", "--at-step", "40",
                                   "--id", "cut", "--connect", zenoh_router, "--timeout", "1.0"])
         assert res.exit_code == 0, res.output
@@ -93,5 +110,7 @@ def test_inject_and_clear_over_zenoh(zenoh_router: str) -> None:
         cloud.put(P.ref_key("default", 1), P.Reference(uav=1, step=50, seq=0, u=np.zeros(3)).encode())
         assert cloud.counts("uav/1/ref")["dropped"] == 1
     finally:
+        for t in tokens:
+            t.undeclare()
         cloud.close()
         edge.close()
