@@ -119,7 +119,11 @@ def test_faults_tolerates_missing_or_malformed():
     assert R.faults({"chaos": {"faults": "x"}}) == []
     got = R.faults({"steps": 100, "dt": 0.1, "chaos": {"faults": [1, {"kind": "drop", "start_s": "bad"},
                                                                   {"start_s": 2, "end_s": 1}]}})
-    assert got == [R.Fault(kind="fault", start_s=2.0, end_s=2.0, target="all")]
+    assert got == [R.Fault(kind="fault", start_s=2.0, end_s=2.0, target="all", source="process")]
+    runtime = R.faults({"steps": 100, "dt": 0.1, "runtime_faults": [
+        "x", {"op": "clear"}, {"op": "inject", "start_s": None}, {"op": "inject", "id": "r", "kind": "loss",
+                                                                   "start_s": 1.0, "end_s": None, "target": "uav 2"}]})
+    assert runtime == [R.Fault(kind="loss", start_s=1.0, end_s=10.0, target="uav 2", source="runtime", id="r")]
 
 
 def test_link_series_totals_equal_report(run_dir):
