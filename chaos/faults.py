@@ -126,6 +126,7 @@ class FaultModel:
     PARAMS: ClassVar[tuple[str, ...]] = ()
     TIME_PARAMS: ClassVar[tuple[str, ...]] = ()  # scale with the time unit
     RATE_PARAMS: ClassVar[tuple[str, ...]] = ()  # scale with 1 / time unit
+    PROB_PARAMS: ClassVar[tuple[str, ...]] = ()  # probabilities in [0, 1]
 
     def decide(self, draw: Draw, t: float, size: int) -> Fate:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -157,6 +158,7 @@ class Loss(FaultModel):
 
     kind: ClassVar[str] = "loss"
     PARAMS: ClassVar[tuple[str, ...]] = ("rate",)
+    PROB_PARAMS: ClassVar[tuple[str, ...]] = ("rate",)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rate", _prob("rate", self.rate))
@@ -183,6 +185,7 @@ class GilbertElliott(FaultModel):
 
     kind: ClassVar[str] = "gilbert_elliott"
     PARAMS: ClassVar[tuple[str, ...]] = ("p_enter", "p_exit", "loss_bad", "loss_good")
+    PROB_PARAMS: ClassVar[tuple[str, ...]] = ("p_enter", "p_exit", "loss_bad", "loss_good")
 
     def __post_init__(self) -> None:
         for p in self.PARAMS:
@@ -240,6 +243,7 @@ class Duplicate(FaultModel):
 
     kind: ClassVar[str] = "duplicate"
     PARAMS: ClassVar[tuple[str, ...]] = ("rate", "copies")
+    PROB_PARAMS: ClassVar[tuple[str, ...]] = ("rate",)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rate", _prob("rate", self.rate))
@@ -259,6 +263,7 @@ class Reorder(FaultModel):
 
     kind: ClassVar[str] = "reorder"
     PARAMS: ClassVar[tuple[str, ...]] = ("rate", "gap")
+    PROB_PARAMS: ClassVar[tuple[str, ...]] = ("rate",)
     TIME_PARAMS: ClassVar[tuple[str, ...]] = ("gap",)
 
     def __post_init__(self) -> None:
@@ -282,6 +287,7 @@ class Corrupt(FaultModel):
 
     kind: ClassVar[str] = "corrupt"
     PARAMS: ClassVar[tuple[str, ...]] = ("rate", "nbytes", "frame")
+    PROB_PARAMS: ClassVar[tuple[str, ...]] = ("rate",)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rate", _prob("rate", self.rate))

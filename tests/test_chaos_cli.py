@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from chaos.experiment import load_experiment
 from chaos.link import ChaosTransport
-from chaos.matrix import matrix_markdown, matrix_row, write_matrix
+from chaos.matrix import axis_unit, matrix_markdown, matrix_row, write_matrix
 from common import protocol as P
 from common.transport import ZenohTransport, free_loopback_port
 from deploy.chaos_cli import check_against_fleet
@@ -52,7 +52,12 @@ def test_matrix_files(tmp_path: Path) -> None:
         rows.append(matrix_row("loss_sweep", p, report, tmp_path / p.name))
     assert rows[1]["value"] == 0.1 and rows[1]["recovery_s"] == 0.5 and rows[2]["recovered"] is False
     md = matrix_markdown(rows)
-    assert "## loss_sweep" in md and "| 0.2 | deviated |" in md and "never" in md
+    # the loss rate is shown in % in the table and the plot, as the experiment's title says it
+    assert rows[2]["shown"] == pytest.approx(20.0) and rows[2]["unit"] == "%"
+    assert "## loss_sweep" in md and "| rate (%) | verdict |" in md and "| 20 | deviated |" in md and "never" in md
+    assert axis_unit("delay", "delay", "seconds") == (1000.0, "ms")
+    assert axis_unit("delay", "delay", "steps")[1] == "steps"
+    assert axis_unit("bandwidth", "rate", "seconds") == (1.0, "")  # bytes per second, not a probability
     paths = write_matrix(rows, tmp_path)
     assert {p.name for p in paths} >= {"resilience.json", "resilience.md"}
     assert json.loads((tmp_path / "resilience.json").read_text())["rows"][2]["dropped"] == 20
