@@ -446,25 +446,30 @@ def saturate(u: np.ndarray, u_max: float) -> np.ndarray:
 
 
 def saturate_with_priority(u_safe: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
-    """|u_i| <= u_max with the safety terms first: u = sat(u_safe) + alpha u_form, alpha in [0, 1]
-    the largest with |u| <= u_max (the formation gets what the safety terms leave of the budget).
+    """|u_i| <= u_max with the safety terms first (no-op when u_max <= 0).
 
-    alpha solves |s + alpha f|^2 = u_max^2: alpha = (-s.f + sqrt((s.f)^2 - |f|^2 (|s|^2 - u_max^2))) / |f|^2.
+    Where eq. 10's sum u_safe + u_form fits in u_max it is flown as is. Elsewhere the safety term
+    is saturated first, s = sat(u_safe), the formation loses the part that pulls against s
+    (f' = u_form - min(u_form . s^, 0) s^: a formation pull cannot cancel or flip a safety term at
+    the limit) and gets what is left of the budget: u = s + alpha f', alpha in [0, 1] the largest
+    with |u| <= u_max, alpha = (-s.f' + sqrt((s.f')^2 - |f'|^2 (|s|^2 - u_max^2))) / |f'|^2.
     """
-    s = saturate(u_safe, u_max)
-    f = _as_array(u_form)
-    total = s + f
+    safe, f = _as_array(u_safe), _as_array(u_form)
+    total = safe + f
     if u_max <= 0:
         return total
     over = _sqnorm(total) > u_max * u_max
     if not _ANY(over, axis=None):
         return total
-    so, fo = s[over], f[over]
+    so = saturate(safe[over], u_max)
+    fo = f[over]
+    s2 = _sqnorm(so)
+    against = np.minimum(_dot_rows(so, fo), 0.0)
+    fo = fo - (against / np.maximum(s2, _EPS))[:, None] * so
     a = _sqnorm(fo)
-    b = _dot_rows(so, fo)
-    c = _sqnorm(so) - u_max * u_max  # <= 0: s is saturated
-    disc = np.maximum(b * b - a * c, 0.0)
-    alpha = np.clip((-b + np.sqrt(disc)) / np.maximum(a, _EPS), 0.0, 1.0)
+    b = _dot_rows(so, fo)  # >= 0
+    c = s2 - u_max * u_max  # <= 0: s is saturated
+    alpha = np.clip((-b + np.sqrt(np.maximum(b * b - a * c, 0.0))) / np.maximum(a, _EPS), 0.0, 1.0)
     out = total.copy()
     out[over] = so + alpha[:, None] * fo
     return saturate(out, u_max)  # rounding: never a hair above u_max

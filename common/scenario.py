@@ -530,6 +530,13 @@ def _build(r: _Reader) -> Scenario:
     rc.done()
     if control.r_d <= control.r_s:
         raise ScenarioError(f"control.r_d: must be > control.r_s (got r_d={control.r_d}, r_s={control.r_s})")
+    stop = control.v_max ** 2 / (2.0 * control.u_max)
+    margin = surface_range(control) - control.r_s
+    if stop >= margin:
+        raise ScenarioError(
+            f"control: a UAV at v_max = {control.v_max:g} m/s needs v_max^2 / (2 u_max) = {stop:.3g} m to stop, "
+            f"not less than the {margin:.3g} m between where the safety terms start (r_s + (r_d - r_s) / 2) "
+            "and r_s: lower v_max, raise u_max or widen r_d - r_s")
 
     rn = r.sub("snn", required=True)
     snn = SNN(

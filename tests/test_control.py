@@ -20,9 +20,12 @@ from cloud_service.control import (
     min_pair_distance,
     obstacle_clearance,
     obstacle_waypoints,
+    saturate,
+    saturate_with_priority,
 )
 from cloud_service.formation import FormationPlan
 from common.dynamics import integrate
+from common.envelope import Envelope, fly
 from common.scenario import Obstacle, load_builtin
 
 FLOCK = load_builtin("flock6")
@@ -162,12 +165,13 @@ def test_no_obstacles_no_change():
     assert obstacle_clearance(p, ()) == math.inf
 
 
-def test_control_law_saturation_and_sum():
+def test_control_law_is_eq10_without_a_limit_and_saturates_with_one():
     rng = np.random.default_rng(1)
     p = rng.random((10, 3)) * 2
     v = rng.normal(size=(10, 3))
     tg = p + rng.normal(size=(10, 3)) * 5
-    free = control_law(p, v, tg, np.zeros(3), CTRL, ())
+    unlimited = dataclasses.replace(CTRL, u_max=0.0)
+    free = control_law(p, v, tg, np.zeros(3), unlimited, ())
     expect = formation_control(p, v, tg, np.zeros(3), CTRL.kp, CTRL.kv) + collision_avoidance(
         p, v, CTRL.r_s, CTRL.r_d, CTRL.kc1, CTRL.kc2, CTRL.collision_profile)
     assert np.allclose(free, expect)  # eq. 10
@@ -176,6 +180,31 @@ def test_control_law_saturation_and_sum():
     assert norms.max() <= 2.0 + 1e-12 and np.linalg.norm(free, axis=1).max() > 2.0
     keep = np.linalg.norm(free, axis=1) <= 2.0
     assert np.allclose(capped[keep], free[keep])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(0.1, 20.0))
+def test_saturation_gives_the_safety_terms_priority(seed, u_max):
+    rng = np.random.default_rng(seed)
+    safe, form = rng.normal(0.0, 10.0, (2, 8, 3))
+    form[0] = -2.0 * safe[0]  # a formation pull straight against the safety term
+    u = saturate_with_priority(safe, form, u_max)
+    norms = np.linalg.norm(u, axis=1)
+    assert (norms <= u_max * (1 + 1e-12)).all()
+    fits = np.linalg.norm(safe + form, axis=1) <= u_max
+    assert np.allclose(u[fits], (safe + form)[fits])  # eq. 10 where the envelope allows it
+    s = saturate(safe, u_max)[~fits]
+    hat = s / np.linalg.norm(s, axis=1, keepdims=True)
+    along = np.einsum("ij,ij->i", u[~fits], hat)
+    assert (along >= np.linalg.norm(s, axis=1) - 1e-9).all()  # the safety term is never weakened
+    side = u[~fits] - along[:, None] * hat  # the formation only adds across it, never beyond its share
+    f = form[~fits]
+    f_side = f - np.einsum("ij,ij->i", f, hat)[:, None] * hat
+    assert np.allclose(np.cross(side, f_side), 0.0, atol=1e-6)
+    assert (np.linalg.norm(side, axis=1) <= np.linalg.norm(f_side, axis=1) + 1e-9).all()
+    # the budget is used: |u| = u_max unless the whole (non-opposing) formation fitted
+    full = np.isclose(norms[~fits], u_max)
+    assert (full | np.isclose(np.linalg.norm(side, axis=1), np.linalg.norm(f_side, axis=1))).all()
 
 
 def test_metrics():
@@ -188,13 +217,15 @@ def test_metrics():
 
 @pytest.mark.parametrize("y0", [0.0, 0.1])
 def test_single_uav_passes_an_obstacle_head_on(y0):
-    """No local minimum in front of an obstacle on the straight line to the target."""
+    """No local minimum in front of an obstacle on the straight line to the target (flown inside
+    the envelope: at v_max the UAV stops within the safety terms' range)."""
     obs = (Obstacle((5.0, 0.0, 5.0), 0.3),)
     p, v = np.array([[0.0, y0, 5.0]]), np.zeros((1, 3))
     target = np.array([[10.0, 0.0, 5.0]])
     clearance = math.inf
+    env = Envelope(CTRL.u_max, CTRL.v_max)
     for _ in range(3000):
-        p, v = integrate(p, v, control_law(p, v, target, np.zeros(3), CTRL, obs), 0.01)
+        p, v, _ = fly(p, v, control_law(p, v, target, np.zeros(3), CTRL, obs), 0.01, env)
         clearance = min(clearance, obstacle_clearance(p, obs))
     assert clearance >= CTRL.r_s
     assert np.linalg.norm(p - target) < 0.05

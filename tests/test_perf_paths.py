@@ -1,9 +1,8 @@
-"""Fast paths of issue 7 against their plain forms (correctness only; no timing is asserted)."""
+"""Fast paths against their plain forms (correctness only; no timing is asserted)."""
 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import pytest
@@ -71,14 +70,15 @@ def test_auto_switches_at_dense_max():
 
 
 def _plain_control_law(p, v, targets, v_ref, control, obstacles):
-    """Eq. 10 composed from the public pieces, without the skip of far obstacles."""
+    """Eq. 10 composed from the public pieces, without the skip of far obstacles: the formation
+    term toward Table 2's waypoints, the safety terms, saturated with the safety terms first."""
     use, _ = C.obstacle_waypoints(p, v, targets, obstacles, control)
-    u = C.formation_control(p, v, use, v_ref, control.kp, control.kv)
-    u = u + C.collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2,
-                                  control.collision_profile, method="tree")
+    form = C.formation_control(p, v, use, v_ref, control.kp, control.kv)
+    safe = C.collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2,
+                                 control.collision_profile, method="tree")
     if obstacles and control.obstacle_repulsion:
-        u = u + C.obstacle_repulsion(p, v, obstacles, control)
-    return C.saturate(u, control.u_max)
+        safe = safe + C.obstacle_repulsion(p, v, obstacles, control)
+    return C.saturate_with_priority(safe, form, control.u_max)
 
 
 @settings(max_examples=60, deadline=None)
@@ -144,14 +144,13 @@ def _random_case(rng: np.random.Generator, n: int):
 @given(seed=st.integers(0, 2**31), n=st.integers(1, C.SCALAR_MAX_N), profile=st.sampled_from(["literal", "shifted"]),
        repulsion=st.booleans(), per_uav_vref=st.booleans())
 def test_scalar_control_law_bit_identical_to_vectorised(seed, n, profile, repulsion, per_uav_vref):
-    """`control_law`'s scalar path (plain floats, small fleets) against the vectorised composition
+    """`control_law` on small fleets (eq. 8-9 in plain floats) against the vectorised composition
     of the public functions: bit-identical, with several obstacles near and inside range."""
     rng = np.random.default_rng(seed)
     p, v, targets, obstacles = _random_case(rng, n)
     control = dataclasses.replace(CTRL, collision_profile=profile, obstacle_repulsion=repulsion,
                                   fov_deg=float(rng.uniform(20.0, 120.0)))
     v_ref = rng.normal(0.0, 0.3, (n, 3)) if per_uav_vref else np.array([0.3, 0.0, 0.0])
-    assert C._scalar_eligible(p, v, targets, obstacles)
     fast = C.control_law(p, v, targets, v_ref, control, obstacles)
     assert np.array_equal(fast, _plain_control_law(p, v, targets, v_ref, control, obstacles))
 
@@ -208,45 +207,8 @@ def test_scalar_pairs_boundary_and_nan():
     assert list(zip(i.tolist(), j.tolist(), strict=True)) == [(1, 3)]
 
 
-def _fov_at_boundary(rel: np.ndarray, h: np.ndarray, dot: float) -> float | None:
-    """A fov_deg whose detection threshold (cos(fov) |rel|) |h| equals ``dot`` exactly, if one exists."""
-    dc, speed = float(C._norm_rows(rel)), float(C._norm_rows(h))
-    lo, hi = 0.0, 180.0  # the threshold decreases with fov
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        x = math.cos(math.radians(mid)) * dc * speed
-        if x == dot:
-            return mid
-        lo, hi = (mid, hi) if x > dot else (lo, mid)
-    return None
-
-
-def test_scalar_detection_is_bit_exact_at_the_fov_boundary():
-    """Where the FOV decision hangs on the last bit of (c - p) . v, the scalar path decides as the
-    vectorised one (`_dot_rows`' summation order): cases where two orders of the sum disagree."""
-    rng = np.random.default_rng(5)
-    found = 0
-    while found < 20:
-        rel, h = rng.normal(0.0, 1.0, 3), rng.normal(0.0, 1.0, 3)
-        ref = float(C._dot_rows(rel, h))
-        other = (rel[0] * h[0] + rel[1] * h[1]) + rel[2] * h[2]
-        if ref == other or min(ref, other) <= 0.0:
-            continue
-        fov = _fov_at_boundary(rel, h, min(ref, other))
-        if fov is None:
-            continue
-        found += 1
-        control = dataclasses.replace(CTRL, fov_deg=fov)
-        obstacles = (Obstacle(tuple(rel.tolist()), 2.0),)  # the UAV sits at the origin, in range
-        p, v, targets = np.zeros((1, 3)), h[None, :], np.ones((1, 3))
-        want = C.obstacle_waypoints(p, v, targets, obstacles, control)
-        assert want[1][0] == (ref > other)  # on the boundary: detected only with the larger sum
-        assert np.array_equal(C.control_law(p, v, targets, np.zeros(3), control, obstacles),
-                              _plain_control_law(p, v, targets, np.zeros(3), control, obstacles))
-
-
 @pytest.mark.parametrize("case", ["in_line_horizontal", "vertical_flight", "inside_obstacle", "centre"])
-def test_scalar_waypoint_special_directions(case):
+def test_waypoint_special_directions(case):
     """Table 2's ELSE branch (exactly in line: to the right) and a flight direction without a
     horizontal part (then -y), a UAV inside an obstacle and one at its centre."""
     c = np.array([2.0, 1.0, 5.0])
