@@ -16,11 +16,13 @@ Foxglove schemas are named as Foxglove's own (``foxglove.PoseInFrame``, ``foxglo
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.scenario import Scenario
 from deploy.report import Run, load_run
 
 FRAME = "world"
@@ -96,10 +98,29 @@ def _shape(center: Any, size: Any, rgba: tuple[float, float, float, float]) -> d
             "size": _v(np.asarray(size, float)), "color": dict(zip("rgba", rgba, strict=True))}
 
 
-def _entity(t: float, eid: str, spheres: list[Any] | None = None, cubes: list[Any] | None = None) -> dict[str, Any]:
+def _entity(t: float, eid: str, spheres: list[Any] | None = None, cubes: list[Any] | None = None,
+            cylinders: list[Any] | None = None) -> dict[str, Any]:
     return {"timestamp": stamp(t), "frame_id": FRAME, "id": eid, "lifetime": {"sec": 0, "nsec": 0},
             "frame_locked": False, "metadata": [], "arrows": [], "cubes": cubes or [], "spheres": spheres or [],
-            "cylinders": [], "lines": [], "triangles": [], "texts": [], "models": []}
+            "cylinders": cylinders or [], "lines": [], "triangles": [], "texts": [], "models": []}
+
+
+_OBSTACLE_RGBA = (0.4, 0.4, 0.4, 0.9)
+
+
+def _obstacle_entity(t: float, sc: Scenario) -> dict[str, Any]:
+    """Obstacles as Foxglove primitives: spheres, cylinders (floor to ceiling, or 1 m above the
+    region without a ceiling) and cubes."""
+    top = sc.room.ceiling if math.isfinite(sc.room.ceiling) else sc.region.hi[2] + 1.0
+    kinds: dict[str, list[Any]] = {"spheres": [], "cylinders": [], "cubes": []}
+    for o in sc.obstacles:
+        if o.shape == "sphere":
+            kinds["spheres"].append(_shape(o.center, (2 * o.radius,) * 3, _OBSTACLE_RGBA))
+            continue
+        lo, hi = o.bounds(sc.room.floor, top)
+        kinds["cylinders" if o.shape == "cylinder" else "cubes"].append(
+            _shape((lo + hi) / 2, hi - lo, _OBSTACLE_RGBA))
+    return _entity(t, "obstacles", **kinds)
 
 
 def scene_update(run: Run, step: int, static: bool) -> dict[str, Any]:
@@ -111,8 +132,7 @@ def scene_update(run: Run, step: int, static: bool) -> dict[str, Any]:
                                            for p in targets if np.all(np.isfinite(p))])]
     if static and run.scenario is not None:
         sc = run.scenario
-        ents.append(_entity(t, "obstacles", spheres=[_shape(o.center, (2 * o.radius,) * 3, (0.4, 0.4, 0.4, 0.9))
-                                                     for o in sc.obstacles]))
+        ents.append(_obstacle_entity(t, sc))
         lo, hi = np.array(sc.region.lo), np.array(sc.region.hi)
         size = np.maximum(hi - lo, 0.02)
         ents.append(_entity(t, "region", cubes=[_shape((lo + hi) / 2, size, (0.2, 0.5, 1.0, 0.15))]))

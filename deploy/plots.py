@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
+from common.scenario import Obstacle  # noqa: E402
 from deploy import report as R  # noqa: E402
 
 DPI = 110
@@ -47,12 +48,46 @@ def _region_and_obstacles(ax: Any, run: R.Run, cells: bool) -> None:
     ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False, ec="k", lw=1.2,
                            label="region Q"))
     if run.scenario is not None:
+        room = run.scenario.room
+        ax.add_patch(Rectangle(room.lo[:2], room.hi[0] - room.lo[0], room.hi[1] - room.lo[1], fill=False,
+                               ec="0.45", lw=2.0, ls="-.", label="walls"))
         for j, o in enumerate(run.scenario.obstacles):
-            ax.add_patch(Circle(o.center[:2], o.radius, color="0.25", alpha=0.8,
-                                label="obstacle" if j == 0 else None))
+            ax.add_patch(_footprint(o, 0.0, color="0.25", alpha=0.8, label="obstacle" if j == 0 else None))
             if run.r_s:
-                ax.add_patch(Circle(o.center[:2], o.radius + run.r_s, fill=False, ls=":", ec="0.25",
-                                    label="obstacle + r_s" if j == 0 else None))
+                ax.add_patch(_footprint(o, run.r_s, fill=False, ls=":", ec="0.25",
+                                        label="obstacle + r_s" if j == 0 else None))
+
+
+def _footprint(o: Obstacle, grow: float, **style: Any) -> Any:
+    """An obstacle's top-view outline, grown by ``grow`` (a box's corners stay square)."""
+    if o.shape == "box":
+        lo, hi = np.array(o.lo[:2]) - grow, np.array(o.hi[:2]) + grow
+        return Rectangle(tuple(lo), *(hi - lo), **style)
+    return Circle(o.center[:2], o.radius + grow, **style)
+
+
+def _draw_obstacle_3d(ax: Any, o: Obstacle, floor: float, ceiling: float) -> None:
+    """A wireframe of a sphere, a floor-to-ceiling cylinder or a box."""
+    if o.shape == "sphere":
+        uu, vv = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
+        cx, cy, cz = o.center
+        ax.plot_wireframe(cx + o.radius * np.cos(uu) * np.sin(vv), cy + o.radius * np.sin(uu) * np.sin(vv),
+                          cz + o.radius * np.cos(vv), color="0.3", lw=0.5)
+        return
+    lo, hi = o.bounds(floor, ceiling)
+    if o.shape == "cylinder":
+        uu, zz = np.mgrid[0:2 * np.pi:24j, lo[2]:hi[2]:6j]
+        ax.plot_wireframe(o.center[0] + o.radius * np.cos(uu), o.center[1] + o.radius * np.sin(uu), zz,
+                          color="0.3", lw=0.5)
+        return
+    for a in range(3):  # the 12 edges: 4 along each axis
+        b, c = [i for i in range(3) if i != a]
+        for yb in (lo[b], hi[b]):
+            for yc in (lo[c], hi[c]):
+                seg = np.zeros((2, 3))
+                seg[:, a] = (lo[a], hi[a])
+                seg[:, b], seg[:, c] = yb, yc
+                ax.plot(*seg.T, color="0.3", lw=0.7)
 
 
 def plot_cvt(run: R.Run, path: Path) -> Path:
@@ -105,7 +140,7 @@ def plot_trajectories_top(run: R.Run, path: Path) -> Path:
 
 
 def plot_trajectories_3d(run: R.Run, path: Path) -> Path:
-    """Fig. 6 / 10 in 3D: twin vs edge paths, targets and obstacle spheres."""
+    """Fig. 6 / 10 in 3D: twin vs edge paths, targets and obstacles."""
     rec = run.record
     fig = plt.figure(figsize=(8, 6.5))
     ax = fig.add_subplot(projection="3d")
@@ -117,11 +152,10 @@ def plot_trajectories_3d(run: R.Run, path: Path) -> Path:
     t0 = rec.targets[0]
     ax.scatter(t0[:, 0], t0[:, 1], t0[:, 2], marker="x", color="k", s=30, label="targets t = 0")
     if run.scenario is not None:
-        uu, vv = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
+        room = run.scenario.room
+        top = room.ceiling if np.isfinite(room.ceiling) else float(np.nanmax(rec.edge_p[..., 2])) + 1.0
         for o in run.scenario.obstacles:
-            cx, cy, cz = o.center
-            ax.plot_wireframe(cx + o.radius * np.cos(uu) * np.sin(vv), cy + o.radius * np.sin(uu) * np.sin(vv),
-                              cz + o.radius * np.cos(vv), color="0.3", lw=0.5)
+            _draw_obstacle_3d(ax, o, room.floor, top)
     ax.plot([], [], "-", color="0.4", label="virtual twin")
     ax.plot([], [], "--", color="k", label="edge (SNN)")
     ax.set_xlabel("x (m)")

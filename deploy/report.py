@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from common.geometry import obstacle_distances
 from common.records import FlightRecord, load_record
 from common.scenario import Scenario, ScenarioError, load_file
 
@@ -107,10 +108,8 @@ def obstacle_clearance(p: np.ndarray, scenario: Scenario | None) -> np.ndarray |
     """Per step and UAV, the distance to the nearest obstacle surface, (T, n); None without obstacles."""
     if scenario is None or not scenario.obstacles:
         return None
-    centers = np.array([o.center for o in scenario.obstacles])
-    radii = np.array([o.radius for o in scenario.obstacles])
-    d = np.linalg.norm(p[:, :, None, :] - centers[None, None], axis=-1) - radii
-    return d.min(axis=2)
+    t, n = p.shape[:2]
+    return obstacle_distances(p.reshape(t * n, 3), scenario.obstacles).min(axis=1).reshape(t, n)
 
 
 def base_targets(record: FlightRecord) -> np.ndarray:
