@@ -142,7 +142,7 @@ def main() -> None:
     from common.transport import free_loopback_port
 
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "deploy.router", "--listen", endpoint], cwd=ROOT,
+    router = subprocess.Popen([sys.executable, "-m", "deploy.launcher.router", "--listen", endpoint], cwd=ROOT,
                               stdout=subprocess.PIPE, text=True)
     me = [sys.executable, __file__, "--endpoint", endpoint, "--edges", str(a.edges), "--rounds", str(a.rounds),
           "--edge-us", str(a.edge_us), "--cloud-us", str(a.cloud_us)]

@@ -16,7 +16,7 @@ import argparse
 import numpy as np
 
 from common.scenario import load_builtin
-from deploy.sim import run_sim
+from deploy.launcher.sim import run_sim
 from edge_agent.agent import EdgeCore
 
 

@@ -7,7 +7,7 @@ and ``deploy`` decides which one a service gets. Payloads are plain bytes (see
 Implementations:
 
 - `ZenohTransport`: one Zenoh session in client mode (``zenoh_client_config``), connected to a
-  router (``open_router`` / ``python -m deploy.router``). Publishers are cached per key.
+  router (``open_router`` / ``python -m deploy.launcher.router``). Publishers are cached per key.
 - `LocalTransport`: handles on an in-memory `LocalBus`, delivering synchronously in the caller's
   thread. For unit tests of services without a network only; integration tests use Zenoh.
 
@@ -289,7 +289,7 @@ def zenoh_router_config(
     endpoints only if not empty. ``credentials_file`` is the usrpwd dictionary (``user:password``
     lines); ``tls_cert``/``tls_key`` the router's certificate for ``tls/...`` endpoints;
     ``mtls=True`` demands a client certificate signed by ``tls_root_ca``; ``access_control`` is
-    Zenoh's ACL section (`deploy.certs.access_control`).
+    Zenoh's ACL section (`deploy.tools.certs.access_control`).
     """
     listen = list(listen)
     if not listen and not config_file:

@@ -14,9 +14,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def start_router(*args: str) -> subprocess.Popen:
-    """``python -m deploy.router ARGS`` (e.g. ``--listen tcp/127.0.0.1:PORT`` or ``--config FILE``),
+    """``python -m deploy.launcher.router ARGS`` (e.g. ``--listen tcp/127.0.0.1:PORT`` or ``--config FILE``),
     returned once it printed ``router ready``."""
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.router", *args], cwd=ROOT, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.launcher.router", *args], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     line = proc.stdout.readline()
     if not line.startswith("router ready"):

@@ -1,7 +1,7 @@
 """Zenoh access control, user/password auth and mutual TLS (issue 6), against a real router process.
 
-A kit from `deploy.certs.make_kit` (what `neurotwin certs` writes) in a temporary folder, a router
-``python -m deploy.router --config router.json5`` on a free 127.0.0.1 port, and clients in this
+A kit from `deploy.tools.certs.make_kit` (what `neurotwin certs` writes) in a temporary folder, a router
+``python -m deploy.launcher.router --config router.json5`` on a free 127.0.0.1 port, and clients in this
 process with the kit's per-role configs. Checks: a client without credentials (or certificate)
 cannot even connect; only the cloud's puts on ``uav/*/ref`` get through the router; an edge's
 puts get through only on its own keys; and a short flock6 runs through the secured router with
@@ -22,7 +22,7 @@ import pytest
 
 from common import protocol as P
 from common.transport import Inbox, ZenohTransport, free_loopback_port, zenoh_client_config
-from deploy.certs import make_kit, shipped_configs
+from deploy.tools.certs import make_kit, shipped_configs
 from tests import helpers
 
 pytestmark = pytest.mark.integration
@@ -119,7 +119,7 @@ def test_shipped_configs_are_the_generators_and_parse():
 
     for name, text in shipped_configs().items():
         path = ROOT / "deploy" / "zenoh" / name
-        assert path.read_text() == text, f"deploy/zenoh/{name} is stale: run deploy.certs.write_shipped"
+        assert path.read_text() == text, f"deploy/zenoh/{name} is stale: run deploy.tools.certs.write_shipped"
         zenoh.Config.from_file(str(path))
 
 
@@ -127,14 +127,14 @@ def test_short_fleet_through_the_secured_router(secured, tmp_path, monkeypatch):
     """Every process with its own role config (cloud.json5, edge-<i>.json5, launcher.json5): the run completes
     and equals the sim (the ACL lets the real traffic through)."""
     kit, endpoint = secured
-    import deploy.fleet as fleet_mod
+    import deploy.launcher.fleet as fleet_mod
     from common.scenario import load_builtin
-    from deploy.sim import run_sim
+    from deploy.launcher.sim import run_sim
 
     original = fleet_mod.python_argv
 
     def argv(module: str, *args: str) -> list[str]:
-        if module == "deploy.process":
+        if module == "deploy.launcher.process":
             role = "cloud" if args[0] == "cloud" else f"edge-{args[args.index('--uav') + 1]}"
             args = (*args, "--zenoh-config", str(kit.client(role)))
         return original(module, *args)
@@ -151,10 +151,10 @@ def test_short_fleet_through_the_secured_router(secured, tmp_path, monkeypatch):
 
 
 def test_fleet_view_table_from_liveliness_and_telemetry():
-    """deploy.status.FleetView on a LocalBus: tokens, telemetry and references make the rows."""
+    """deploy.tools.status.FleetView on a LocalBus: tokens, telemetry and references make the rows."""
     from common import auth
     from common.transport import LocalBus
-    from deploy.status import FleetView
+    from deploy.tools.status import FleetView
 
     bus = LocalBus()
     view = FleetView(bus.transport(), "f", clock=lambda: 10.0)
@@ -182,7 +182,7 @@ def test_fleet_view_table_from_liveliness_and_telemetry():
 
 def test_cli_fleet_status_once_with_monitor_role(secured):
     kit, _ = secured
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "fleet", "status", "--zenoh-config",
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli.main", "fleet", "status", "--zenoh-config",
                            str(kit.client("monitor")), "--once", "--duration", "0.5", "--expect", "2"],
                           capture_output=True, text=True, timeout=30, cwd=ROOT,
                           env={**__import__("os").environ, "COLUMNS": "200"})

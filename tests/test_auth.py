@@ -115,7 +115,7 @@ def test_missing_key_file(tmp_path):
 
 
 def test_process_rejects_bad_key_file(tmp_path, capsys):
-    from deploy.process import main
+    from deploy.launcher.process import main
 
     bad = tmp_path / "k"
     bad.write_text("ab" * 32)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from deploy import bench
-from deploy.cli import app
+from deploy.cli.main import app
+from deploy.tools import bench
 
 SIM = {"stepping_s": 1.5}
 

@@ -15,7 +15,7 @@ from chaos.link import ChaosTransport
 from chaos.matrix import matrix_markdown, matrix_row, write_matrix
 from common import protocol as P
 from common.transport import ZenohTransport, free_loopback_port
-from deploy.cli import app
+from deploy.cli.main import app
 from tests import helpers
 
 runner = CliRunner()
@@ -62,7 +62,7 @@ def test_matrix_files(tmp_path: Path) -> None:
 
 @pytest.fixture
 def zenoh_router():
-    """A router as its own process (``python -m deploy.router``), stopped with SIGTERM."""
+    """A router as its own process (``python -m deploy.launcher.router``), stopped with SIGTERM."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     proc = helpers.start_router("--listen", endpoint)
     try:

@@ -71,7 +71,7 @@ def run_experiment(name: str, body: str, tmp_path: Path) -> tuple[subprocess.Com
     toml.write_text(f'name = "{name}"\nscenario = "flock6"\nsteps = 900\nunits = "seconds"\n{HYPOTHESIS}'
                     + textwrap.dedent(body))
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "chaos", "run", str(toml), "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli.main", "chaos", "run", str(toml), "--out", str(out),
                            "--no-report", "--quiet"], capture_output=True, text=True, timeout=240)
     report = json.loads((out / "report.json").read_text()) if (out / "report.json").exists() else {}
     return proc, report
@@ -103,7 +103,7 @@ def test_a_hypothesis_that_does_not_hold_exits_1(tmp_path):
                     + HYPOTHESIS.replace("max_deviation_m = 0.05", "max_deviation_m = 0.001")
                     .replace("max_recovery_s = 3.0", "max_recovery_s = 0.0") + textwrap.dedent(strict))
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "chaos", "run", str(toml), "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli.main", "chaos", "run", str(toml), "--out", str(out),
                            "--no-report", "--quiet"], capture_output=True, text=True, timeout=240)
     assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
     report = json.loads((out / "report.json").read_text())

@@ -12,11 +12,11 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from common.scenario import load_builtin
-from deploy.cli import app
-from deploy.export import export_mcap
-from deploy.runs import write_run
-from deploy.sim import run_sim
-from deploy.sweep import report_of
+from deploy.cli.main import app
+from deploy.launcher.runs import write_run
+from deploy.launcher.sim import run_sim
+from deploy.outputs.export import export_mcap
+from deploy.tools.sweep import report_of
 
 STEPS = 120
 
@@ -40,7 +40,7 @@ def _read(path: Path):
 
 
 def test_mcap_reads_back(run_dir):
-    from deploy.report import load_run
+    from deploy.outputs.report import load_run
 
     path = export_mcap(run_dir)
     run = load_run(run_dir)

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from common.scenario import load_builtin
-from deploy.fleet import FleetError, run_fleet
-from deploy.sim import run_sim
+from deploy.launcher.fleet import FleetError, run_fleet
+from deploy.launcher.sim import run_sim
 from tests.helpers import processes_mentioning
 
 pytestmark = pytest.mark.integration
@@ -33,7 +33,8 @@ def scheduling_policies(run_dir) -> dict[str, set[int]]:
         try:
             comm = Path(f"/proc/{pid}/comm").read_text().strip()
             cmd = Path(f"/proc/{pid}/cmdline").read_text().replace("\0", " ")
-            role = next((r for r in ("edge", "cloud") if comm.startswith(r) or f"deploy.process {r} " in cmd), None)
+            role = next((r for r in ("edge", "cloud")
+                         if comm.startswith(r) or f"deploy.launcher.process {r} " in cmd), None)
             if role is None:
                 continue  # the zygote
             found.setdefault(role, set()).update(os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task"))
@@ -87,7 +88,7 @@ def test_fleet_leaves_no_process_and_writes_logs(fleet_and_sim):
     run_dir, *_ = fleet_and_sim
     assert not processes_mentioning(str(run_dir))
     logs = sorted(p.name for p in (run_dir / "logs").iterdir())
-    # the services were forked from the zygote (deploy.zygote), whose log is kept only if not empty
+    # the services were forked from the zygote (deploy.launcher.zygote), whose log is kept only if not empty
     assert logs == sorted(["router.log", "cloud.log"] + [f"edge{i}.log" for i in range(1, 7)])
 
 
@@ -100,7 +101,7 @@ def test_dead_edge_is_reported_with_name_and_status(short_flock, tmp_path):
             os.kill(procs_holder["pid"], 9)
 
     procs_holder: dict[str, int] = {}
-    import deploy.fleet as fleet_mod
+    import deploy.launcher.fleet as fleet_mod
 
     original = fleet_mod.ProcessGroup.start
 
@@ -121,8 +122,8 @@ def test_dead_edge_is_reported_with_name_and_status(short_flock, tmp_path):
 
 def test_cli_fleet_up_writes_fleet_report(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "fleet", "up", "--scenario", "deploy15", "--steps", "60",
-                           "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=180)
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli.main", "fleet", "up", "--scenario", "deploy15",
+                           "--steps", "60", "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr
     report = json.loads((out / "report.json").read_text())
     assert report["mode"] == "fleet" and report["n_uavs"] == 15 and report["steps"] == 60
@@ -204,7 +205,7 @@ def test_direct_links_give_the_same_run_over_links_that_skip_the_router(short_fl
     _, _, sim, _ = fleet_and_sim
     links: dict[str, int] = {}
     pids: dict[str, int] = {}
-    import deploy.fleet as fleet_mod
+    import deploy.launcher.fleet as fleet_mod
 
     original = fleet_mod.ProcessGroup.start
 

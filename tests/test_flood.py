@@ -35,8 +35,8 @@ from common import protocol as P
 from common.clock import batch_plan
 from common.scenario import load_builtin
 from common.transport import ZenohTransport, free_loopback_port
-from deploy.fleet import TICK_WINDOW, run_fleet
-from deploy.sim import run_sim
+from deploy.launcher.fleet import TICK_WINDOW, run_fleet
+from deploy.launcher.sim import run_sim
 from tests import helpers
 
 pytestmark = pytest.mark.integration

@@ -128,7 +128,7 @@ def test_edge_log_rejects_bad_modes_and_another_uavs_batch():
 
 
 def test_an_edges_ack_goes_where_the_routers_access_control_lets_it_put():
-    from deploy.certs import access_control
+    from deploy.tools.certs import access_control
 
     rules = {r["id"]: r for r in access_control([7])["rules"]}
     allowed = rules["edge-7-send"]["key_exprs"]

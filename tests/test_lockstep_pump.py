@@ -18,7 +18,7 @@ from common.clock import batch_plan
 from common.scenario import load_builtin
 from common.shell import ServiceShell
 from common.transport import LocalBus, LocalTransport
-from deploy.sim import run_sim
+from deploy.launcher.sim import run_sim
 from edge_agent import service as edge_service
 from edge_agent.service import EdgeService
 

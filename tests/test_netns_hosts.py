@@ -7,9 +7,9 @@ Topology (per test run, unique names; addresses exist only inside these namespac
     <p>-rt 10.200.0.1   <p>-cl 10.200.0.2   <p>-e1 10.200.0.11  ...  <p>-e6 10.200.0.16
     router + launcher   cloud               edge 1                   edge 6
 
-The router (``python -m deploy.router``) and the launcher (clock + recorder: `deploy.fleet.run_fleet`
+The router (``python -m deploy.launcher.router``) and the launcher (clock + recorder: `deploy.launcher.fleet.run_fleet`
 with ``connect=`` the router, this file run as a script) live in the router host; the cloud and
-every edge are started by the launcher with ``ip netns exec <host> python -m deploy.process ...``,
+every edge are started by the launcher with ``ip netns exec <host> python -m deploy.launcher.process ...``,
 so each is a separate host reaching the router only over its veth. A short flock6 must give
 exactly the sim's numbers. The kernel-level case adds ``iptables -m statistic`` random loss on
 one edge host (10 %, incoming) and a full partition (DROP everything) of another edge host for 1.5 s: TCP and
@@ -142,7 +142,8 @@ def run_across_hosts(h: Hosts, run_dir: Path, during=None, timeout_s: float = 30
     """Router + launcher in the router host, cloud and edges in theirs; returns the launcher's result."""
     run_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/{ROUTER_IP}:{PORT}"
-    router = h.popen(h.router, [sys.executable, "-m", "deploy.router", "--listen", endpoint], run_dir / "router.log")
+    router = h.popen(h.router, [sys.executable, "-m", "deploy.launcher.router", "--listen", endpoint],
+                     run_dir / "router.log")
     deadline = time.monotonic() + 10
     while "router ready" not in (run_dir / "router.log").read_text():
         assert router.poll() is None and time.monotonic() < deadline, (run_dir / "router.log").read_text()
@@ -166,7 +167,7 @@ def _check_equals_sim(run_dir: Path, exact_bytes: bool = True) -> None:
     import numpy as np
 
     from common.scenario import load_builtin
-    from deploy.sim import run_sim
+    from deploy.launcher.sim import run_sim
 
     got = np.load(run_dir / "result.npz")
     sim = run_sim(load_builtin("flock6").with_steps(STEPS))
@@ -224,13 +225,13 @@ def _launch(run_dir: Path, endpoint: str, hostmap: dict[str, str]) -> int:
     sys.path.insert(0, str(ROOT))
     import numpy as np
 
-    import deploy.fleet as fleet_mod
+    import deploy.launcher.fleet as fleet_mod
     from common.scenario import load_builtin
 
     original = fleet_mod.python_argv
 
     def argv(module: str, *args: str) -> list[str]:
-        if module != "deploy.process":
+        if module != "deploy.launcher.process":
             return original(module, *args)
         ns = hostmap["cloud"] if args[0] == "cloud" else hostmap[args[args.index("--uav") + 1]]
         return ["ip", "netns", "exec", ns, *original(module, *args)]

@@ -7,7 +7,7 @@ import signal
 import threading
 import time
 
-from deploy.process import _linger
+from deploy.launcher.process import _linger
 
 
 def test_linger_ends_soon_after_a_signal_another_thread_received():

@@ -14,12 +14,12 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from common.scenario import load_builtin
-from deploy import report as R
-from deploy.cli import app
-from deploy.paper_tables import TABLE_4, TABLE_6, for_scenario
-from deploy.runs import write_run
-from deploy.sim import run_sim
-from deploy.sweep import report_of
+from deploy.cli.main import app
+from deploy.launcher.runs import write_run
+from deploy.launcher.sim import run_sim
+from deploy.outputs import report as R
+from deploy.outputs.paper_tables import TABLE_4, TABLE_6, for_scenario
+from deploy.tools.sweep import report_of
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 FAULTS = [{"kind": "drop", "start_s": 0.5, "end_s": 1.2, "target": "uav/2/ref"},

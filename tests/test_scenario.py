@@ -88,11 +88,11 @@ def test_not_toml_and_unknown_builtin():
 def test_cli_bad_scenario_file_exits_nonzero_without_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(textwrap.dedent(sm.builtin_text("flock6").replace("r_s = 0.5", "r_s = -1")))
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "--scenario-file", str(bad), "--quiet"],
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli.main", "sim", "--scenario-file", str(bad), "--quiet"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "control.r_s: must be > 0" in proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout
-    missing = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "--scenario-file",
+    missing = subprocess.run([sys.executable, "-m", "deploy.cli.main", "sim", "--scenario-file",
                               str(tmp_path / "missing.toml")], capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "cannot read scenario file" in missing.stderr

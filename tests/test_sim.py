@@ -11,7 +11,7 @@ import pytest
 
 from common.records import hold_coder
 from common.scenario import load_builtin
-from deploy.sim import baseline_sizes, run_sim
+from deploy.launcher.sim import baseline_sizes, run_sim
 
 REPORT_UAV_KEYS = {"id", "neurons", "spikes", "utilization", "weight_updates", "tracking_rmse",
                    "tracking_rmse_settled", "tracking_max_settled", "floor_rmse_settled", "floor_max_settled",
@@ -64,7 +64,7 @@ def test_hold_coder_holds_last_sent_value():
 
 def test_cli_sim_writes_report(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "--scenario", "flock6", "--steps", "120",
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli.main", "sim", "--scenario", "flock6", "--steps", "120",
                            "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     report = json.loads((out / "report.json").read_text())

@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from common.scenario import load_builtin
-from deploy.cli import app
-from deploy.sweep import (
+from deploy.cli.main import app
+from deploy.tools.sweep import (
     DEFAULT_GRID,
     SpecError,
     best_schedule,

@@ -1,6 +1,6 @@
 """Transport tests: LocalTransport semantics (no network) and ZenohTransport against a real router.
 
-The integration tests start ``python -m deploy.router`` on a free 127.0.0.1 port, connect
+The integration tests start ``python -m deploy.launcher.router`` on a free 127.0.0.1 port, connect
 ZenohTransport clients in this process and in a child process, and check that every process
 they start exits. A watchdog (faulthandler) kills the run if a test hangs instead of blocking CI.
 """
@@ -30,7 +30,7 @@ from common.transport import (
     ZenohTransport,
     free_loopback_port,
 )
-from deploy.router import run_router
+from deploy.launcher.router import run_router
 
 ROOT = Path(__file__).resolve().parents[1]
 HANG_S = 25.0
@@ -183,7 +183,7 @@ class Proc:
 
 def start_router() -> tuple[Proc, str]:
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    router = Proc([sys.executable, "-m", "deploy.router", "--listen", endpoint])
+    router = Proc([sys.executable, "-m", "deploy.launcher.router", "--listen", endpoint])
     router.expect("router ready")
     return router, endpoint
 
@@ -422,7 +422,7 @@ def test_client_reconnects_after_router_restart() -> None:
             proc.p.send_signal(signal.SIGKILL)
             proc.wait(5)
             t0 = time.perf_counter()
-            proc = Proc([sys.executable, "-m", "deploy.router", "--listen", endpoint])
+            proc = Proc([sys.executable, "-m", "deploy.launcher.router", "--listen", endpoint])
             proc.expect("router ready")
 
             def delivered() -> bool:

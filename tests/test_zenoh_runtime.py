@@ -1,5 +1,5 @@
 """The launcher's Zenoh runtime layout: every process it starts gets one worker thread per Zenoh
-async runtime (`deploy.fleet.ZENOH_RUNTIME`), unless the user set ``ZENOH_RUNTIME`` already; and
+async runtime (`deploy.launcher.fleet.ZENOH_RUNTIME`), unless the user set ``ZENOH_RUNTIME`` already; and
 Zenoh accepts the layout (it panics on one it cannot parse)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import os
 import subprocess
 import sys
 
-from deploy.fleet import ZENOH_RUNTIME, ProcessGroup
+from deploy.launcher.fleet import ZENOH_RUNTIME, ProcessGroup
 
 PRINT_ENV = "import os; print(os.environ.get('ZENOH_RUNTIME'))"
 

@@ -1,4 +1,4 @@
-"""`deploy.zygote`: services forked from one preloaded interpreter are real, separate processes
+"""`deploy.launcher.zygote`: services forked from one preloaded interpreter are real, separate processes
 (their own pid, session, name and log), their exit statuses reach the launcher as Popen's would,
 they die with the zygote, and a zygote that cannot serve is reported (the launcher then starts
 fresh interpreters). Real processes, no network."""
@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from deploy.fleet import ZENOH_RUNTIME, ProcessGroup, child_env, python_argv
-from deploy.zygote import Zygote, ZygoteError
+from deploy.launcher.fleet import ZENOH_RUNTIME, ProcessGroup, child_env, python_argv
+from deploy.launcher.zygote import Zygote, ZygoteError
 
 PROBE = "tests.zygote_probe"
 
@@ -132,11 +132,11 @@ def test_the_launcher_falls_back_to_fresh_interpreters(tmp_path, caplog):
     procs = ProcessGroup(tmp_path / "logs")
     procs.zygote = Zygote.start(tmp_path, tmp_path / "zygote.log", child_env(), preload=("no_such_module_x",))
     with caplog.at_level(logging.WARNING, logger="neurotwin.fleet"):
-        proc = procs.start("svc", python_argv("deploy.process", "--help"))
+        proc = procs.start("svc", python_argv("deploy.launcher.process", "--help"))
     try:
         assert procs.zygote is None  # closed: later processes start fresh too
         assert proc.popen.wait(timeout=30) == 0
-        assert "usage: python -m deploy.process" in proc.log_path.read_text()
+        assert "usage: python -m deploy.launcher.process" in proc.log_path.read_text()
         assert any("starting fresh interpreters" in r.message for r in caplog.records)
         assert "no_such_module_x" in (tmp_path / "zygote.log").read_text()  # its log is kept: not empty
     finally:
@@ -152,7 +152,7 @@ def test_only_services_are_forked(tmp_path):
         assert other.popen.wait(timeout=30) == 0
         # Popen'd by the launcher itself, in its own process group and the launcher's session
         assert other.log_path.read_text().split() == [str(os.getpid()), "True", str(os.getsid(0))]
-        svc = procs.start("svc", python_argv("deploy.process", "--help"))
+        svc = procs.start("svc", python_argv("deploy.launcher.process", "--help"))
         assert svc.popen.wait(timeout=30) == 0
         assert Path(f"/proc/{svc.popen.pid}").exists() is False
         assert type(svc.popen).__name__ == "ForkedProcess"

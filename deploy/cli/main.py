@@ -112,8 +112,8 @@ def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, q
                run_dir: Path | None = None, make_report: bool = False) -> dict:
     """Build ``report.json`` from a sim or fleet result, write the run folder, print the summary;
     with ``make_report`` also report.md and the plots (`render_report`)."""
-    from deploy.runs import build_report, new_run_dir, write_run
-    from deploy.sim import baseline_sizes
+    from deploy.launcher.runs import build_report, new_run_dir, write_run
+    from deploy.launcher.sim import baseline_sizes
 
     t_rep = time.perf_counter()
     ref_b, state_b = baseline_sizes(sc)
@@ -136,7 +136,7 @@ def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, q
 
 def render_report(run_dir: Path, uav: int | None = None, timing: bool = True) -> Path | None:
     """Write report.md and the PNGs of a run folder; a failure is a warning, never a lost run."""
-    from deploy.report import RunError, generate
+    from deploy.outputs.report import RunError, generate
 
     try:
         path = generate(run_dir, uav=uav, timing=timing)
@@ -168,7 +168,7 @@ def sim(
 ) -> None:
     """Run cloud and edge cores in one process (the reference run); write report.json, report.md, plots."""
     sc = load_scenario(scenario, scenario_file, seed, steps)
-    from deploy.sim import run_sim
+    from deploy.launcher.sim import run_sim
 
     t0 = time.perf_counter()
     if quiet:
@@ -219,8 +219,8 @@ def fleet_up(
     process's log into the run folder, then prints the summary.
     """
     sc = load_scenario(scenario, scenario_file, seed, steps)
-    from deploy.fleet import FleetError, run_fleet
-    from deploy.runs import new_run_dir
+    from deploy.launcher.fleet import FleetError, run_fleet
+    from deploy.launcher.runs import new_run_dir
 
     try:
         protocol_fleet_ok(fleet)
@@ -267,7 +267,7 @@ def fleet_status(
     expect: Annotated[int, typer.Option("--expect", min=0, help="UAVs 1..N must be up (exit 1 if not).")] = 0,
 ) -> None:
     """A live table of the cloud and every UAV, from liveliness and telemetry (Ctrl-C to stop)."""
-    from deploy.status import run_status
+    from deploy.tools.status import run_status
 
     if connect is None and zenoh_config is None:
         fail("need --connect ENDPOINT or --zenoh-config FILE")
@@ -298,7 +298,7 @@ def certs(
 ) -> None:
     """Make the security kit of a multi-host fleet: CA + certificates (mutual TLS), router credentials,
     router.json5 with access control, one client json5 per role and the fleet key (deploy/README.md)."""
-    from deploy.certs import make_kit
+    from deploy.tools.certs import make_kit
 
     try:
         ids = _uav_ids(uavs)
@@ -355,7 +355,7 @@ def router(
                                                 "--listen replaces its endpoints.")] = None,
 ) -> None:
     """Run a Zenoh router (a Zenoh session in router mode); the official zenohd works as a drop-in."""
-    from deploy.router import _listening, run_router
+    from deploy.launcher.router import _listening, run_router
 
     endpoints = listen or ([] if config else ["tcp/127.0.0.1:7447"])
     shown = endpoints or _listening(str(config))
@@ -379,7 +379,7 @@ def cloud(
     """Run the cloud service: virtual twin, CVT and control law; publishes uav/<id>/ref (signed with the fleet key)."""
     import logging
 
-    from deploy.process import serve_cloud
+    from deploy.launcher.process import serve_cloud
 
     sc = load_scenario(scenario, scenario_file, seed)
     logging.basicConfig(level="INFO")
@@ -406,7 +406,7 @@ def _endpoints(connect: str, zenoh_config: Path | None) -> list[str]:
 
 
 def _fleet_key(path: Path | None) -> bytes | None:
-    from deploy.process import load_fleet_key
+    from deploy.launcher.process import load_fleet_key
 
     try:
         return load_fleet_key(_path(path))
@@ -433,7 +433,7 @@ def edge(
     unless given one."""
     import logging
 
-    from deploy.process import parse_uavs, serve_edge
+    from deploy.launcher.process import parse_uavs, serve_edge
 
     try:
         uavs = parse_uavs(uav)
@@ -465,7 +465,7 @@ def report_cmd(
     no_timing: Annotated[bool, typer.Option("--no-timing", help="Skip timing the SNN per step.")] = False,
 ) -> None:
     """Write report.md and PNG plots beside a run's report.json (sim, fleet or chaos run)."""
-    from deploy.report import RunError, generate
+    from deploy.outputs.report import RunError, generate
 
     try:
         path = generate(run_dir, uav=uav, timing=not no_timing)
@@ -482,8 +482,8 @@ def export_cmd(
     stride: Annotated[int, typer.Option("--stride", min=1, help="Export every N-th step.")] = 1,
 ) -> None:
     """Export a run folder for viewers: `--mcap` writes poses, u, û, spikes and obstacles as MCAP."""
-    from deploy.export import export_mcap
-    from deploy.report import RunError
+    from deploy.outputs.export import export_mcap
+    from deploy.outputs.report import RunError
 
     if not mcap:
         fail("choose a format: --mcap")
@@ -509,8 +509,8 @@ def sweep_cmd(
     no_plot: Annotated[bool, typer.Option("--no-plot", help="Skip sweep.png.")] = False,
 ) -> None:
     """Run a grid of reference schedules in-process; table, Pareto front and best schedule."""
-    from deploy.runs import new_run_dir
-    from deploy.sweep import DEFAULT_GRID, SpecError, best_schedule, markdown_table, run_sweep, write_sweep
+    from deploy.launcher.runs import new_run_dir
+    from deploy.tools.sweep import DEFAULT_GRID, SpecError, best_schedule, markdown_table, run_sweep, write_sweep
 
     sc = load_scenario(scenario, scenario_file, seed, steps)
     syncs = {"on": (True,), "off": (False,), "both": (True, False)}.get(sync)
@@ -550,7 +550,7 @@ def bench(
              "and stepping also their range, and the targets are judged on the medians.")] = 3,
 ) -> None:
     """Measure SNN, cloud, sim and fleet costs and print them against their goals (issues 3, 7)."""
-    from deploy.bench import main as bench_main
+    from deploy.tools.bench import main as bench_main
 
     if quick and fleet_only:
         fail("--quick skips the fleets and --fleet-only measures only them: choose one")
@@ -558,7 +558,7 @@ def bench(
                                 agents_per_process=agents_per_process, fleet_only=fleet_only, repeat=repeat))
 
 
-from deploy.chaos_cli import chaos_app  # noqa: E402 - the chaos sub-app (issue 4)
+from deploy.cli.chaos import chaos_app  # noqa: E402 - the chaos sub-app (issue 4)
 
 app.add_typer(chaos_app, name="chaos")
 

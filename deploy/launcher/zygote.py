@@ -1,6 +1,6 @@
 """Start the fleet's services by forking one preloaded interpreter (a "zygote").
 
-A fresh ``python -m deploy.process`` spends ~0.25 s of CPU before it does anything of its own:
+A fresh ``python -m deploy.launcher.process`` spends ~0.25 s of CPU before it does anything of its own:
 the interpreter, numpy, Zenoh, msgpack, our modules (the cloud also scipy). `fleet up` starts
 1 + N of them at once on a 2-vCPU machine, so start-up was that CPU divided by two (deploy15:
 17 processes, ~5 s of CPU, 2.7 s). The zygote imports all of it once, then forks every service
@@ -19,7 +19,7 @@ zygote's stdin, ``{"name", "module", "args", "log"}`` (and ``"batch": true`` for
 `subprocess.Popen.returncode`: negative for a signal). EOF on stdin ends the zygote; its
 children die with it (``PR_SET_PDEATHSIG``), as Popen'd services die with the launcher.
 
-A forked child keeps the zygote's command line (``python -m deploy.zygote --run-dir DIR``), so
+A forked child keeps the zygote's command line (``python -m deploy.launcher.zygote --run-dir DIR``), so
 ``ps`` shows the run folder; its ``comm`` is the service's name (``ps -o comm``, ``top``).
 """
 
@@ -40,8 +40,8 @@ import traceback
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-# what the services import (deploy.process imports the rest lazily); scipy is the cloud's (CVT, assignment)
-PRELOAD = ("numpy", "msgpack", "zenoh", "deploy.process", "edge_agent.service", "cloud_service.service",
+# what the services import (deploy.launcher.process imports the rest lazily); scipy is the cloud's (CVT, assignment)
+PRELOAD = ("numpy", "msgpack", "zenoh", "deploy.launcher.process", "edge_agent.service", "cloud_service.service",
            "chaos.link", "scipy.optimize", "scipy.spatial")
 READY_TIMEOUT_S = 30.0
 _PR_SET_PDEATHSIG, _PR_SET_NAME = 1, 15
@@ -58,7 +58,7 @@ def batch_scheduling() -> None:
     """Put the calling thread, and every thread it starts later, under Linux's ``SCHED_BATCH``
     policy: the same CFS share of the CPU as before, but a wake-up of this process no longer
     preempts the one running (it waits for that one's slice or its next sleep). The launcher asks
-    for it for the edges of a lockstep fleet (`deploy.fleet.run_fleet`): many processes that each
+    for it for the edges of a lockstep fleet (`deploy.launcher.fleet.run_fleet`): many processes that each
     wake once a batch on a 2-vCPU machine; fewer preemptions are fewer cold caches. No-op where
     the policy does not exist. A Popen ``preexec_fn``, and a forked service's first step."""
     policy = getattr(os, "SCHED_BATCH", None)
@@ -140,7 +140,8 @@ def _become(request: dict, zygote: int, wake_r: int, wake_w: int) -> int:
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
     os.close(wake_r)
     os.close(wake_w)
-    os.setpgid(0, 0)  # its own process group (killpg), in the launcher's session: see deploy.fleet.ProcessGroup.start
+    # its own process group (killpg), in the launcher's session: see deploy.launcher.fleet.ProcessGroup.start
+    os.setpgid(0, 0)
     die_with_parent()
     if request.get("batch") is True:
         batch_scheduling()  # before Zenoh starts its threads: they inherit the policy
@@ -164,7 +165,7 @@ def _become(request: dict, zygote: int, wake_r: int, wake_w: int) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m deploy.zygote", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m deploy.launcher.zygote", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run-dir", default="", help="the run folder (shown in ps for the zygote and its children)")
     parser.add_argument("--preload", default=",".join(PRELOAD), help="comma-separated modules to import first")
     args = parser.parse_args(argv)
@@ -248,7 +249,7 @@ class Zygote:
         """Start the zygote (its preload runs while the caller goes on; `fork` waits for it)."""
         log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(log_path, "ab") as err:
-            popen = subprocess.Popen([sys.executable, "-m", "deploy.zygote", "--run-dir", str(run_dir),
+            popen = subprocess.Popen([sys.executable, "-m", "deploy.launcher.zygote", "--run-dir", str(run_dir),
                                       "--preload", ",".join(preload)],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=dict(env),
                                      process_group=0, preexec_fn=preexec_fn)

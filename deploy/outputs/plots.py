@@ -1,6 +1,6 @@
 """The run report's figures (matplotlib, Agg backend: headless). One function per PNG.
 
-The data come from `deploy.report` (pure); this module only draws. Figure numbers refer to the
+The data come from `deploy.outputs.report` (pure); this module only draws. Figure numbers refer to the
 paper: CVT cells (Fig. 5, 9), twin vs edge trajectories (Fig. 6, 10), u vs u_hat (Fig. 7), spike
 rasters (Fig. 8, 11), spikes per UAV (Tables 4, 6).
 """
@@ -19,7 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
-from deploy import report as R  # noqa: E402
+from deploy.outputs import report as R  # noqa: E402
 
 DPI = 110
 FAULT_COLORS = ("tab:red", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
@@ -196,7 +196,7 @@ def plot_raster_fleet(run: R.Run, path: Path) -> Path:
 
 def plot_spikes_table(run: R.Run, path: Path) -> Path:
     """Tables 4 / 6 as bars: spikes and utilization per UAV, ours next to the paper's where it has one."""
-    from deploy.paper_tables import for_scenario
+    from deploy.outputs.paper_tables import for_scenario
 
     uavs = run.report["uavs"]
     ids = np.array([u["id"] for u in uavs])

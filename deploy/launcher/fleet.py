@@ -22,7 +22,7 @@ fork), waits for their liveliness tokens, then acts as the lockstep clock and th
   it finished ``j``. The stop tick goes out with the last bundle, so the last tick is done when
   the edges' final log chunks are in.
 
-In lockstep the edge processes run under Linux's ``SCHED_BATCH`` (`deploy.zygote.batch_scheduling`):
+In lockstep the edge processes run under Linux's ``SCHED_BATCH`` (`deploy.launcher.zygote.batch_scheduling`):
 a batch wakes every edge, and a woken edge that preempts the running process costs both their caches.
 
 At the end (success, failure or Ctrl-C) every process it started is stopped (SIGTERM, then
@@ -55,8 +55,8 @@ from common.protocol import DecodeStats
 from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario, dumps
 from common.transport import ZenohTransport, free_loopback_port
-from deploy.sim import LinkCounters, SimResult
-from deploy.zygote import ForkedProcess, Zygote, ZygoteError, batch_scheduling, die_with_parent
+from deploy.launcher.sim import LinkCounters, SimResult
+from deploy.launcher.zygote import ForkedProcess, Zygote, ZygoteError, batch_scheduling, die_with_parent
 
 log = logging.getLogger("neurotwin.fleet")
 
@@ -101,7 +101,7 @@ class ManagedProcess:
 def child_env() -> dict[str, str]:
     """The environment of every process the launcher starts (the user's own settings win): one
     worker thread per Zenoh runtime (`ZENOH_RUNTIME`); numpy's BLAS on one thread, so the zygote
-    is single-threaded and may fork (`deploy.zygote`; the services' small matrices never gain from
+    is single-threaded and may fork (`deploy.launcher.zygote`; the services' small matrices never gain from
     BLAS threads)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
@@ -121,11 +121,11 @@ class ProcessGroup:
 
     log_dir: Path
     procs: list[ManagedProcess] = field(default_factory=list)
-    zygote: Zygote | None = None  # set: services (`python -m deploy.process ...`) are forked from it
+    zygote: Zygote | None = None  # set: services (`python -m deploy.launcher.process ...`) are forked from it
     batch: set[str] = field(default_factory=set)  # names started under SCHED_BATCH (zygote.batch_scheduling)
 
     def start_zygote(self, run_dir: Path) -> None:
-        """Start a zygote (`deploy.zygote`) to fork the services from; its preload runs meanwhile."""
+        """Start a zygote (`deploy.launcher.zygote`) to fork the services from; its preload runs meanwhile."""
         self.zygote = Zygote.start(run_dir, self.log_dir / "zygote.log", child_env(), preexec_fn=die_with_parent)
 
     def start(self, name: str, argv: list[str]) -> ManagedProcess:
@@ -151,7 +151,7 @@ class ProcessGroup:
     def _fork(self, name: str, argv: list[str], log_path: Path, batch: bool) -> ForkedProcess | None:
         """A service forked from the zygote, or None (no zygote, not a service, or the zygote failed:
         then it is closed and every later process starts as a fresh interpreter)."""
-        if self.zygote is None or argv[:3] != [sys.executable, "-m", "deploy.process"]:
+        if self.zygote is None or argv[:3] != [sys.executable, "-m", "deploy.launcher.process"]:
             return None
         try:
             return self.zygote.fork(name, argv[2], argv[3:], log_path, batch=batch)
@@ -417,10 +417,10 @@ def run_fleet(
     fork_services: bool = True,
     direct_links: bool = False,
 ) -> SimResult:
-    """Launch and run the whole fleet; returns the same result type as `deploy.sim.run_sim`.
+    """Launch and run the whole fleet; returns the same result type as `deploy.launcher.sim.run_sim`.
 
     ``fork_services``: fork the cloud and edge processes from one preloaded interpreter
-    (`deploy.zygote`: the same processes, each its own, without ~0.25 s of imports each); False
+    (`deploy.launcher.zygote`: the same processes, each its own, without ~0.25 s of imports each); False
     starts every one as a fresh interpreter. ``direct_links`` (embedded router only): the cloud and
     edges are Zenoh peers on loopback, linked straight to each other (`zenoh_peer_config`): the
     control link skips the router, so a router fault no longer cuts it.
@@ -454,7 +454,7 @@ def run_fleet(
             procs.start_zygote(run_dir)
         if connect is None:
             endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-            argv["router"] = python_argv("deploy.router", "--listen", endpoint)
+            argv["router"] = python_argv("deploy.launcher.router", "--listen", endpoint)
             procs.start("router", argv["router"])
         else:
             endpoint = connect
@@ -472,7 +472,7 @@ def run_fleet(
             common_args += ["--realtime"]
         if direct_links:
             common_args += ["--direct-links"]
-        argv["cloud"] = python_argv("deploy.process", "cloud", *common_args)
+        argv["cloud"] = python_argv("deploy.launcher.process", "cloud", *common_args)
         procs.start("cloud", argv["cloud"])
         for group in edge_groups(ids, agents_per_process):
             name = edge_process_name(group)
@@ -483,7 +483,7 @@ def run_fleet(
                 # or router, on every batch's critical path (no gain measured for the cloud)
                 procs.batch.add(name)
             spec = str(group[0]) if len(group) == 1 else f"{group[0]}-{group[-1]}"
-            argv[name] = python_argv("deploy.process", "edge", "--uav", spec, *common_args,
+            argv[name] = python_argv("deploy.launcher.process", "edge", "--uav", spec, *common_args,
                                      "--checkpoint-dir", str(run_dir / "checkpoints"))
             procs.start(name, argv[name])
             for uav in group:

@@ -5,7 +5,7 @@
   `chaos.commands.ChaosCommand` on ``neurotwin/<fleet>/chaos/cmd`` of a running fleet and print the
   chaos links' acknowledgements (``chaos/ack/<role>``). In lockstep the command names the step it
   applies from (``--at-step``, default: a little ahead of the clock's last tick), for replay;
-- ``chaos run FILE|NAME``: run an experiment on a fresh fleet (`deploy.fleet.run_fleet` with the
+- ``chaos run FILE|NAME``: run an experiment on a fresh fleet (`deploy.launcher.fleet.run_fleet` with the
   plan and the process faults), write report.json (mode ``chaos``, with a ``chaos`` section) and
   exit 1 when the hypothesis did not hold;
 - ``chaos matrix``: run the sweeps and write ``resilience.md``, ``resilience.json`` and
@@ -39,13 +39,13 @@ Ahead = Annotated[int, typer.Option("--ahead", min=0, help="Default --at-step ma
 
 
 def _console():
-    from deploy.cli import console, err_console
+    from deploy.cli.main import console, err_console
 
     return console, err_console
 
 
 def _fail(message: str, code: int = 2) -> None:
-    from deploy.cli import fail
+    from deploy.cli.main import fail
 
     fail(message, code)
 
@@ -257,8 +257,8 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
     from common.clock import batch_plan
     from common.records import write_json_atomic
     from common.scenario import resolve
-    from deploy.cli import finish_run, render_report
-    from deploy.fleet import FleetError, run_fleet
+    from deploy.cli.main import finish_run, render_report
+    from deploy.launcher.fleet import FleetError, run_fleet
 
     console, _ = _console()
     sc = resolve(exp.scenario, Path(exp.scenario_file) if exp.scenario_file else None, None)

@@ -2,7 +2,7 @@
 
 Everything here is pure (arrays and dictionaries in, arrays, dictionaries and markdown text out)
 except `load_run`, `snn_step_timing` (it measures wall time) and `generate`, which writes the
-folder's ``report.md`` and PNGs (`deploy.plots`). The markdown tables are written from column
+folder's ``report.md`` and PNGs (`deploy.outputs.plots`). The markdown tables are written from column
 specs (`UAV_COLUMNS`, `FLEET_ROWS`, `BANDWIDTH_ROWS`) and `parse_markdown_tables` reads them back,
 which is how the tests check that report.md says what report.json says.
 
@@ -359,7 +359,7 @@ def bandwidth_table(report: dict[str, Any]) -> str:
 
 def paper_table(report: dict[str, Any]) -> str | None:
     """Our spikes and utilization next to the paper's Table 4 / 6 (deploy15 / flock6), else None."""
-    from deploy.paper_tables import for_scenario
+    from deploy.outputs.paper_tables import for_scenario
 
     table = for_scenario(report.get("scenario", ""))
     if table is None:
@@ -447,7 +447,7 @@ def build_markdown(run: Run, uav: int, figures: Sequence[str] = (), timing: dict
             "## Per-UAV", "", uav_table(rep), ""]
     paper = paper_table(rep)
     if paper is not None:
-        from deploy.paper_tables import for_scenario
+        from deploy.outputs.paper_tables import for_scenario
 
         t = for_scenario(rep["scenario"])
         assert t is not None
@@ -492,7 +492,7 @@ def generate(run_dir: str | Path, uav: int | None = None, plots: bool = True, ti
         raise RunError(f"--uav {chosen}: this run has UAVs 1..{run.n}")
     figures: list[Path] = []
     if plots:
-        from deploy.plots import write_plots
+        from deploy.outputs.plots import write_plots
 
         figures = write_plots(run, chosen)
     t = snn_step_timing(run.scenario, run.record, chosen, timing_repeats) if timing and run.scenario else None

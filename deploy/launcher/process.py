@@ -1,4 +1,4 @@
-"""Service processes: ``python -m deploy.process cloud|edge ...``.
+"""Service processes: ``python -m deploy.launcher.process cloud|edge ...``.
 
 This is where a service is handed its transport (DESIGN.md: `deploy` decides whether a service
 gets the plain or the chaos-wrapped one). The module keeps its imports lean (no Typer, no Rich,
@@ -191,7 +191,7 @@ def serve_edge(uav: int | list[int], connect: list[str], fleet: str = "default",
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.process", description="Run one NeuroTwin service.")
+    parser = argparse.ArgumentParser(prog="python -m deploy.launcher.process", description="Run one NeuroTwin service.")
     parser.add_argument("role", choices=("cloud", "edge"))
     parser.add_argument("--connect", action="append", default=[],
                         help="router endpoint, e.g. tcp/127.0.0.1:7447 (needed unless --zenoh-config names one)")

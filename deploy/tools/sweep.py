@@ -122,8 +122,8 @@ def pareto_front(saving: Sequence[float], deviation: Sequence[float]) -> list[bo
 
 
 def report_of(sc: Scenario, result: Any, wall: float, mode: str = "sim") -> dict[str, Any]:
-    """report.json of a `deploy.sim.SimResult` (as `neurotwin sim` builds it)."""
-    from deploy.sim import baseline_sizes
+    """report.json of a `deploy.launcher.sim.SimResult` (as `neurotwin sim` builds it)."""
+    from deploy.launcher.sim import baseline_sizes
 
     ref_b, state_b = baseline_sizes(sc)
     c = result.counters
@@ -153,7 +153,7 @@ def summarize(report: dict[str, Any]) -> dict[str, Any]:
 
 def run_point(job: tuple[Scenario, dict[str, Any], bool]) -> dict[str, Any]:
     """Run one (scenario, schedule overrides, twin sync) point in-process; a sweep row."""
-    from deploy.sim import run_sim
+    from deploy.launcher.sim import run_sim
 
     base, overrides, sync = job
     sc = base.with_overrides(schedule=dict(overrides), twin={"sync": sync}).with_steps(base.steps)
@@ -272,7 +272,7 @@ def write_sweep(out_dir: Path, scenario: Scenario, rows: list[dict[str, Any]], c
     write_json_atomic(paths[0], data)
     paths[1].write_text(sweep_markdown(scenario, rows, command), encoding="utf-8")
     if plot:
-        from deploy.plots import plot_sweep
+        from deploy.outputs.plots import plot_sweep
 
         paths.append(plot_sweep(rows, out_dir / "sweep.png", title=f"{scenario.name}: schedules"))
     return paths

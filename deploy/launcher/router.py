@@ -1,4 +1,4 @@
-"""The embedded Zenoh router: ``python -m deploy.router --listen tcp/127.0.0.1:7447``.
+"""The embedded Zenoh router: ``python -m deploy.launcher.router --listen tcp/127.0.0.1:7447``.
 
 A Zenoh session opened in router mode is a working router; clients in other processes connect
 to it. `run_router` blocks until SIGINT/SIGTERM (when run in the main thread) or until ``stop``
@@ -67,7 +67,7 @@ def _listening(config_file: str) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.router", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m deploy.launcher.router", description=__doc__.splitlines()[0])
     parser.add_argument(
         "--listen", action="append", default=None, help="endpoint to listen on (repeatable), default tcp/127.0.0.1:7447"
     )

@@ -8,8 +8,8 @@ Rows (each with its goal or the anchor it is compared with):
 - cloud us/step (`CloudCore.step`: control law eq. 7-10, schedule, twin) for 6, 15, 100 and 1000
   UAVs, and the plan (Lloyd CVT + assignment) time; the authors' MATLAB case study 2 redone
   (8 UAVs, 4 obstacles, 1426 steps of 0.1 s, Lloyd 1000 samples x 100 iterations);
-- in-process sim wall time (`deploy.sim.run_sim`) and simulated seconds per wall second;
-- fleet wall time (`deploy.fleet.run_fleet`: start-up, stepping, report writing), Zenoh overhead per
+- in-process sim wall time (`deploy.launcher.sim.run_sim`) and simulated seconds per wall second;
+- fleet wall time (`deploy.launcher.fleet.run_fleet`: start-up, stepping, report writing), Zenoh overhead per
   lockstep step (fleet stepping minus sim stepping, per step), RSS of the edge processes; start-up
   and stepping against issue 3's targets for this 2-vCPU machine (`FLEET_GOALS`, one process per
   UAV); ``--agents-per-process K`` hosts K agents in each edge process instead. Each fleet runs
@@ -144,7 +144,7 @@ def matlab_row() -> dict[str, float]:
 
 
 def sim_run(scenario: Scenario) -> dict[str, float]:
-    from deploy.sim import run_sim
+    from deploy.launcher.sim import run_sim
 
     t0 = time.perf_counter()
     result = run_sim(scenario)
@@ -156,7 +156,7 @@ def sim_run(scenario: Scenario) -> dict[str, float]:
 
 def _edge_memory_kb() -> tuple[list[int], list[int]]:
     """VmRSS and Pss (kB) of the edge-agent processes among this process's descendants: started
-    as ``python -m deploy.process edge``, or forked from the zygote (``comm`` ``edge<id>``). Pss
+    as ``python -m deploy.launcher.process edge``, or forked from the zygote (``comm`` ``edge<id>``). Pss
     splits pages shared with the zygote and the other services among them; RSS counts them whole."""
     me = os.getpid()
     parents: dict[int, int] = {}
@@ -174,7 +174,7 @@ def _edge_memory_kb() -> tuple[list[int], list[int]]:
                 comm = f.read().strip()
         except (OSError, IndexError, ValueError):
             continue
-        if ("deploy.process" in line and " edge " in f" {line} ") or comm.startswith("edge"):
+        if ("deploy.launcher.process" in line and " edge " in f" {line} ") or comm.startswith("edge"):
             edges.add(pid)
 
     def descends(pid: int) -> bool:
@@ -209,8 +209,8 @@ FLEET_GOALS: dict[str, dict[str, float]] = {
 
 def fleet_run(scenario: Scenario, agents_per_process: int = 1) -> dict[str, float]:
     """`run_fleet` plus the report writing of `neurotwin fleet up`, timed in parts."""
-    from deploy.cli import finish_run
-    from deploy.fleet import run_fleet
+    from deploy.cli.main import finish_run
+    from deploy.launcher.fleet import run_fleet
 
     rss: list[int] = []
     pss: list[int] = []

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.report import Run, load_run
+from deploy.outputs.report import Run, load_run
 
 FRAME = "world"
 MODES = {0: "track", 1: "hold", 2: "failsafe", 3: "down"}

@@ -1,0 +1,1 @@
+"""The `neurotwin` command line: the Typer app is ``deploy.cli.main.app``."""

@@ -1,0 +1,1 @@
+"""Operator tools: the benchmark, schedule sweeps, the security kit and the live fleet status."""
