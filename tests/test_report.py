@@ -19,6 +19,7 @@ from deploy.launcher.runs import write_run
 from deploy.launcher.sim import run_sim
 from deploy.outputs import report as R
 from deploy.outputs.paper_tables import TABLE_4, TABLE_6, for_scenario
+from deploy.outputs.render import generate
 from deploy.tools.sweep import report_of
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -53,7 +54,7 @@ def _pngs(d: Path) -> list[Path]:
 
 
 def test_every_plot_written_and_linked(run_dir):
-    md_path = R.generate(run_dir, uav=2, timing=False)
+    md_path = generate(run_dir, uav=2, timing=False)
     pngs = _pngs(run_dir)
     names = {p.name for p in pngs}
     assert {"cvt.png", "trajectories_top.png", "trajectories_3d.png", "control_uav2.png", "raster_uav2.png",
@@ -77,7 +78,7 @@ def _close(cell: str, value: float | None, scale: float, fmt: str) -> bool:
 
 
 def test_markdown_tables_match_report_json(run_dir):
-    R.generate(run_dir, uav=1, plots=False, timing=False)
+    generate(run_dir, uav=1, plots=False, timing=False)
     rep = json.loads((run_dir / "report.json").read_text())
     tables = R.parse_markdown_tables((run_dir / "report.md").read_text())
 
@@ -105,7 +106,7 @@ def test_markdown_tables_match_report_json(run_dir):
 
 
 def test_chaos_run_fault_timeline(chaos_dir):
-    md_path = R.generate(chaos_dir, timing=False)
+    md_path = generate(chaos_dir, timing=False)
     tables = R.parse_markdown_tables(md_path.read_text())
     faults = tables["Chaos faults"]
     assert [f["kind"] for f in faults] == ["drop", "partition", "delay"]

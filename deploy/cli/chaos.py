@@ -25,6 +25,7 @@ import typer
 from rich.table import Table
 
 from chaos.faults import ChaosError
+from deploy.cli.options import console, err_console, fail
 
 chaos_app = typer.Typer(help="Chaos: inject faults into a running fleet, run experiments, build the resilience matrix.",
                         no_args_is_help=True)
@@ -38,18 +39,6 @@ AtStep = Annotated[int | None, typer.Option("--at-step", min=0,
 Ahead = Annotated[int, typer.Option("--ahead", min=0, help="Default --at-step margin past the last tick.")]
 
 
-def _console():
-    from deploy.cli.main import console, err_console
-
-    return console, err_console
-
-
-def _fail(message: str, code: int = 2) -> None:
-    from deploy.cli.main import fail
-
-    fail(message, code)
-
-
 # --------------------------------------------------------------------------- list / show
 
 
@@ -58,7 +47,6 @@ def chaos_list() -> None:
     """List the built-in experiments."""
     from chaos.experiment import builtin_names, load_experiment
 
-    console, _ = _console()
     table = Table("name", "runs", "steps", "title")
     for name in builtin_names():
         exp = load_experiment(name)
@@ -73,7 +61,7 @@ def chaos_show(name: Annotated[str, typer.Argument(help="Built-in experiment nam
 
     path = builtin_path(name)
     if path is None:
-        _fail(f"no built-in experiment {name!r} (built-ins: {', '.join(builtin_names())})")
+        fail(f"no built-in experiment {name!r} (built-ins: {', '.join(builtin_names())})")
     typer.echo(path.read_text(encoding="utf-8"), nl=False)
 
 
@@ -108,15 +96,14 @@ def _send_command(cmd_builder: Any, connect: str, fleet: str, at_step: int | Non
     from common.protocol import ProtocolError, validate_fleet
     from common.transport import ZenohTransport
 
-    console, err_console = _console()
     try:
         validate_fleet(fleet)
     except ProtocolError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     try:
         transport = ZenohTransport.connect([connect], connect_timeout_ms=3000)
     except Exception as exc:  # zenoh raises its own error types
-        _fail(f"cannot connect to {connect}: {exc}", code=1)
+        fail(f"cannot connect to {connect}: {exc}", code=1)
     acks: list[C.ChaosAck] = []
     try:
         sub = transport.subscribe(C.ack_key(fleet), lambda k, p: _collect(acks, p))
@@ -133,7 +120,7 @@ def _send_command(cmd_builder: Any, connect: str, fleet: str, at_step: int | Non
         try:
             cmd = cmd_builder(from_step)
         except ProtocolError as exc:
-            _fail(str(exc))
+            fail(str(exc))
         transport.put(C.cmd_key(fleet), cmd.encode())
         console.print(f"sent {cmd.op} {cmd.id} on {C.cmd_key(fleet)}"
                       + (f", from step {from_step}" if from_step >= 0 else ", from now"))
@@ -145,7 +132,7 @@ def _send_command(cmd_builder: Any, connect: str, fleet: str, at_step: int | Non
         transport.close()
     mine = [a for a in acks if a.id == cmd.id]
     if not mine:
-        _fail(f"no chaos link acknowledged within {timeout:g} s (is the fleet running with the chaos layer?)",
+        fail(f"no chaos link acknowledged within {timeout:g} s (is the fleet running with the chaos layer?)",
               code=1)
     table = Table("role", "ok", "from step", "note")
     for a in sorted(mine, key=lambda a: a.role):
@@ -209,9 +196,9 @@ def chaos_inject(
     try:
         fault_from_table(Reader(dict(table), "fault"), cid)  # fail fast, with the field named
     except ChaosError as exc:
-        _fail(str(exc).replace("fault.", "--").replace("_", "-") if "fault." in str(exc) else str(exc))
+        fail(str(exc).replace("fault.", "--").replace("_", "-") if "fault." in str(exc) else str(exc))
     if units not in ("steps", "seconds"):
-        _fail(f"--units: must be steps or seconds (got {units!r})")
+        fail(f"--units: must be steps or seconds (got {units!r})")
 
     def build(from_step: int) -> C.ChaosCommand:
         return C.ChaosCommand(id=cid, op="inject", fault=table, from_step=from_step, units=units,
@@ -257,10 +244,9 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
     from common.clock import batch_plan
     from common.records import write_json_atomic
     from common.scenario import resolve
-    from deploy.cli.main import finish_run, render_report
     from deploy.launcher.fleet import FleetError, run_fleet
+    from deploy.outputs.summary import finish_run, render_report
 
-    console, _ = _console()
     sc = resolve(exp.scenario, Path(exp.scenario_file) if exp.scenario_file else None, None)
     sc = sc.with_steps(steps or exp.steps)
     plan, pfs = resolve_experiment(exp, sc.dt, sc.steps)
@@ -320,7 +306,6 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
 
 
 def print_verdict(report: dict[str, Any]) -> None:
-    console, _ = _console()
     ch = report["chaos"]
     colour = "green" if ch.get("ok") else "red"
     console.print(f"[bold {colour}]{ch['experiment']}: hypothesis {ch['verdict']}[/]")
@@ -355,11 +340,10 @@ def chaos_run(
     from chaos.experiment import load_experiment
     from common.scenario import ScenarioError
 
-    console, _ = _console()
     try:
         exp = load_experiment(experiment)
     except ChaosError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     base = out or Path("runs") / f"chaos-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     points = exp.points()
     failed = []
@@ -369,7 +353,7 @@ def chaos_run(
             report = run_point(point, run_dir, steps=steps, log_level=log_level, quiet=quiet,
                                make_report=not no_report)
         except (ChaosError, ScenarioError) as exc:
-            _fail(str(exc))
+            fail(str(exc))
         print_verdict(report)
         if not report["chaos"].get("ok"):
             failed.append(point.name)
@@ -395,14 +379,13 @@ def chaos_matrix(
     from chaos.experiment import load_experiment
     from chaos.matrix import matrix_row, write_matrix
 
-    console, _ = _console()
     base = out or Path("runs") / f"chaos-matrix-{time.strftime('%Y%m%d-%H%M%S')}"
     rows = []
     for name in experiments or ["loss_sweep", "delay_sweep"]:
         try:
             exp = load_experiment(name)
         except ChaosError as exc:
-            _fail(str(exc))
+            fail(str(exc))
         for point in exp.points():
             run_dir = base / exp.name / point.name.replace("@", "_")
             console.print(f"[bold]{point.name}[/] -> {run_dir}")

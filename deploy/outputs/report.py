@@ -1,8 +1,8 @@
 """`neurotwin report`: a run folder's ``report.json`` + ``flight.npz`` -> ``report.md`` and figure data.
 
 Everything here is pure (arrays and dictionaries in, arrays, dictionaries and markdown text out)
-except `load_run`, `snn_step_timing` (it measures wall time) and `generate`, which writes the
-folder's ``report.md`` and PNGs (`deploy.outputs.plots`). The markdown tables are written from column
+except `load_run` and `snn_step_timing` (it measures wall time); `deploy.outputs.render.generate`
+writes the folder's ``report.md`` and PNGs (`deploy.outputs.plots`). The markdown tables are written from column
 specs (`UAV_COLUMNS`, `FLEET_ROWS`, `BANDWIDTH_ROWS`) and `parse_markdown_tables` reads them back,
 which is how the tests check that report.md says what report.json says.
 
@@ -478,24 +478,3 @@ def build_markdown(run: Run, uav: int, figures: Sequence[str] = (), timing: dict
         out.append("")
     out.append(f"Single-UAV figures show UAV {uav}.")
     return "\n".join(out) + "\n"
-
-
-# --------------------------------------------------------------------------- the command
-
-
-def generate(run_dir: str | Path, uav: int | None = None, plots: bool = True, timing: bool = True,
-             timing_repeats: int = 3) -> Path:
-    """Write ``report.md`` and the PNGs into a run folder; returns the report.md path."""
-    run = load_run(run_dir)
-    chosen = default_uav(run.report) if uav is None else uav
-    if not 1 <= chosen <= run.n:
-        raise RunError(f"--uav {chosen}: this run has UAVs 1..{run.n}")
-    figures: list[Path] = []
-    if plots:
-        from deploy.outputs.plots import write_plots
-
-        figures = write_plots(run, chosen)
-    t = snn_step_timing(run.scenario, run.record, chosen, timing_repeats) if timing and run.scenario else None
-    path = run.dir / "report.md"
-    path.write_text(build_markdown(run, chosen, [str(f) for f in figures], t), encoding="utf-8")
-    return path

@@ -209,8 +209,8 @@ FLEET_GOALS: dict[str, dict[str, float]] = {
 
 def fleet_run(scenario: Scenario, agents_per_process: int = 1) -> dict[str, float]:
     """`run_fleet` plus the report writing of `neurotwin fleet up`, timed in parts."""
-    from deploy.cli.main import finish_run
     from deploy.launcher.fleet import run_fleet
+    from deploy.outputs.summary import finish_run
 
     rss: list[int] = []
     pss: list[int] = []

@@ -1,0 +1,101 @@
+"""What every `neurotwin` command shares: the option types, the scenario loader and the one-line failure.
+
+Every command that takes a scenario accepts ``--scenario NAME`` (a built-in) or
+``--scenario-file PATH`` (a TOML file) and ``--seed`` to override the scenario's seed. Bad input
+gives a one-line message naming what is wrong and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from common import scenario as scenario_mod
+from common.scenario import Scenario, ScenarioError
+from deploy.outputs.terminal import console, err_console
+
+__all__ = ["console", "err_console"]
+
+ScenarioName = Annotated[
+    str | None, typer.Option("--scenario", "-s", help="Built-in scenario name (see `neurotwin scenarios list`).")
+]
+ScenarioFile = Annotated[Path | None, typer.Option("--scenario-file", "-f", help="Scenario TOML file.")]
+Seed = Annotated[int | None, typer.Option("--seed", min=0, help="Override the scenario's seed.")]
+Steps = Annotated[int | None, typer.Option("--steps", min=1, help="Run only the first N steps (quick runs).")]
+Out = Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (default runs/<mode>-<scenario>-<time>).")]
+NoReport = Annotated[bool, typer.Option("--no-report", help="Skip report.md and the plots (report.json is kept).")]
+Connect = Annotated[str | None, typer.Option("--connect", "-c", help="Router endpoint, e.g. tcp/127.0.0.1:7447.")]
+Fleet = Annotated[str, typer.Option("--fleet", help="Fleet name: key expressions live under neurotwin/<fleet>/.")]
+FleetKeyFile = Annotated[Path | None, typer.Option(
+    "--fleet-key-file", envvar="NEUROTWIN_FLEET_KEY_FILE",
+    help="Fleet key (hex, mode 0600; `neurotwin certs` makes one): the cloud signs every reference, edges "
+         "reject unsigned, forged and replayed ones. Without it references are not authenticated.")]
+ZenohConfig = Annotated[Path | None, typer.Option(
+    "--zenoh-config", help="Zenoh client json5 (credentials, TLS), e.g. from `neurotwin certs`.")]
+
+
+def fail(message: str, code: int = 2) -> None:
+    """Print a clear error and exit non-zero."""
+    err_console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code)
+
+
+def load_scenario(name: str | None, path: Path | None, seed: int | None, steps: int | None = None) -> Scenario:
+    try:
+        return scenario_mod.resolve(name, path, seed).with_steps(steps)
+    except ScenarioError as exc:
+        fail(str(exc))
+        raise  # unreachable, for type checkers
+
+
+def progress_bar(label: str):
+    """The transient progress bar of a run (steps done, elapsed time, a live info field)."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn(f"[bold]{label}[/] {{task.description}}"), BarColumn(),
+               TextColumn("{task.completed}/{task.total} steps"), TimeElapsedColumn(),
+               TextColumn("{task.fields[info]}"))
+    return Progress(*columns, console=console, transient=True)
+
+
+def protocol_fleet_ok(fleet: str) -> None:
+    from common.protocol import validate_fleet
+
+    validate_fleet(fleet)
+
+
+def path_text(p: Path | None) -> str | None:
+    return str(p) if p is not None else None
+
+
+def endpoints(connect: str, zenoh_config: Path | None) -> list[str]:
+    """``--connect``, except that the default endpoint gives way to a ``--zenoh-config``'s own."""
+    return [] if zenoh_config is not None and connect == "tcp/127.0.0.1:7447" else [connect]
+
+
+def fleet_key(path: Path | None) -> bytes | None:
+    from deploy.launcher.process import load_fleet_key
+
+    try:
+        return load_fleet_key(path_text(path))
+    except ValueError as exc:
+        fail(str(exc))
+        raise
+
+
+def uav_ids(spec: str) -> list[int]:
+    """``N`` (1..N), ``A-B`` or a comma list of those, as sorted unique UAV ids."""
+    spec = spec.strip()
+    if spec.isdigit():
+        return list(range(1, int(spec) + 1))
+    ids: list[int] = []
+    for part in spec.split(","):
+        a, _, b = part.strip().partition("-")
+        if not a.isdigit() or (b and not b.isdigit()):
+            raise ValueError(f"--uavs {spec!r}: use N, A-B or a comma list of ids")
+        ids += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    if not ids or min(ids) < 1:
+        raise ValueError(f"--uavs {spec!r}: no UAV ids (ids start at 1)")
+    return sorted(set(ids))
