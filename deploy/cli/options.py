@@ -23,7 +23,8 @@ ScenarioName = Annotated[
 ]
 ScenarioFile = Annotated[Path | None, typer.Option("--scenario-file", "-f", help="Scenario TOML file.")]
 Seed = Annotated[int | None, typer.Option("--seed", min=0, help="Override the scenario's seed.")]
-Steps = Annotated[int | None, typer.Option("--steps", min=1, help="Run only the first N steps (quick runs).")]
+Steps = Annotated[int | None, typer.Option("--steps", min=1, help="Run only the first N steps (quick runs; at "
+                                           "most the scenario's own).")]
 Out = Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (default runs/<mode>-<scenario>-<time>).")]
 NoReport = Annotated[bool, typer.Option("--no-report", help="Skip report.md and the plots (report.json is kept).")]
 Connect = Annotated[str | None, typer.Option("--connect", "-c", help="Router endpoint, e.g. tcp/127.0.0.1:7447.")]
@@ -43,11 +44,17 @@ def fail(message: str, code: int = 2) -> None:
 
 
 def load_scenario(name: str | None, path: Path | None, seed: int | None, steps: int | None = None) -> Scenario:
+    """The scenario of ``--scenario``/``--scenario-file``/``--seed``, cut to ``--steps`` (which may
+    shorten the run, never lengthen it: a longer run is a scenario with a longer ``duration_s``)."""
     try:
-        return scenario_mod.resolve(name, path, seed).with_steps(steps)
+        sc = scenario_mod.resolve(name, path, seed)
     except ScenarioError as exc:
         fail(str(exc))
         raise  # unreachable, for type checkers
+    if steps is not None and steps > sc.steps:
+        fail(f"--steps {steps}: scenario {sc.name} runs {sc.steps} steps ({sc.duration_s:g} s at dt {sc.dt:g} s); "
+             "for a longer run raise duration_s in a --scenario-file")
+    return sc.with_steps(steps)
 
 
 def progress_bar(label: str):
