@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from common.scenario import Obstacle, Region, Room
+if TYPE_CHECKING:  # annotations only: common.scenario checks layouts with these functions
+    from common.scenario import Obstacle, Region, Room
 
 _EPS = 1e-12
 #: Outward normals of the room's faces as seen from inside (the direction a face pushes a UAV):

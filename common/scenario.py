@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from common import geometry
+
 SCHEMA_VERSION = 1
 
 
@@ -671,8 +673,6 @@ def _inside_room(room: Room, x: np.ndarray) -> bool:
 def _check_layout(sc: Scenario) -> None:
     """Where things are: region and pads inside the room, obstacles in the room, no pad or
     region inside an obstacle (one clear message each)."""
-    from common import geometry  # geometry imports this module's dataclasses
-
     room = sc.room
     lo, hi = region_sweep(sc.region, sc.flock, sc.duration_s)
     if not (_inside_room(room, lo) and _inside_room(room, hi)):
