@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 
 from common import scenario as scenario_mod
 from common.scenario import Scenario, ScenarioError
@@ -38,8 +39,8 @@ ZenohConfig = Annotated[Path | None, typer.Option(
 
 
 def fail(message: str, code: int = 2) -> None:
-    """Print a clear error and exit non-zero."""
-    err_console.print(f"[bold red]error:[/] {message}")
+    """Print a clear error and exit non-zero (the message is text, not Rich markup: ``[plots]`` stays)."""
+    err_console.print(f"[bold red]error:[/] {escape(message)}")
     raise typer.Exit(code)
 
 

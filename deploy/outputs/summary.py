@@ -7,25 +7,23 @@ import time
 from pathlib import Path
 
 import typer
-from rich.table import Table
+from rich.markup import escape
 
 from common.scenario import Scenario
 from deploy.outputs.loud import SAFETY_EXIT, print_violations
-from deploy.outputs.terminal import console, err_console
+from deploy.outputs.terminal import console, err_console, print_table
 
 
 def print_summary(report: dict, title: str) -> None:
-    """The per-UAV table (spikes, utilization, tracking, deviation, messages) and the fleet line."""
-    table = Table(title=title)
-    for col in ("UAV", "spikes", "util %", "w-upd", "rmse>1s", "floor", "max>1s", "floor max", "dev max m",
-                "refs", "states"):
-        table.add_column(col, justify="right")
-    for u in report["uavs"]:
-        table.add_row(str(u["id"]), str(u["spikes"]), f"{100 * u['utilization']:.2f}", str(u["weight_updates"]),
-                      f"{u['tracking_rmse_settled']:.4f}", f"{u['floor_rmse_settled']:.4f}",
-                      f"{u['tracking_max_settled']:.3f}", f"{u['floor_max_settled']:.3f}",
-                      f"{u['deviation_max_m']:.3f}", str(u["ref_msgs"]), str(u["state_msgs"]))
-    console.print(table)
+    """The per-UAV table (spikes, utilization, tracking, deviation, messages; never cut, see
+    `print_table`) and the fleet lines."""
+    headers = ("UAV", "spikes", "util %", "w-upd", "rmse>1s", "floor", "max>1s", "floor max", "dev max m",
+               "refs", "states")
+    rows = [(str(u["id"]), str(u["spikes"]), f"{100 * u['utilization']:.2f}", str(u["weight_updates"]),
+             f"{u['tracking_rmse_settled']:.4f}", f"{u['floor_rmse_settled']:.4f}", f"{u['tracking_max_settled']:.3f}",
+             f"{u['floor_max_settled']:.3f}", f"{u['deviation_max_m']:.3f}", str(u["ref_msgs"]), str(u["state_msgs"]))
+            for u in report["uavs"]]
+    print_table(console, headers, rows, title)
     f = report["fleet"]
     bw = f["bandwidth"]
 
@@ -86,7 +84,7 @@ def render_report(run_dir: Path, uav: int | None = None, timing: bool = True) ->
     try:
         path = generate(run_dir, uav=uav, timing=timing)
     except (RunError, ImportError, OSError, ValueError) as exc:
-        err_console.print(f"[yellow]warning:[/] no report.md for {run_dir}: {exc}")
+        err_console.print(f"[yellow]warning:[/] no report.md for {escape(f'{run_dir}: {exc}')}")
         return None
     console.print(f"report: {path} (+ plots)")
     return path
