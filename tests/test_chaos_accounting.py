@@ -23,7 +23,7 @@ from chaos.plan import ChaosPlan
 from common.clock import batch_plan
 from common.records import load_record
 from common.scenario import load_builtin
-from deploy.sim import run_sim
+from deploy.launcher.sim import run_sim
 
 pytestmark = pytest.mark.integration
 
@@ -89,7 +89,7 @@ def test_counts_survive_kills_and_equal_the_plan_replayed_over_the_record(tmp_pa
     path = tmp_path / "accounting.toml"
     path.write_text(textwrap.dedent(EXPERIMENT))
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "chaos", "run", str(path), "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli.main", "chaos", "run", str(path), "--out", str(out),
                            "--no-report", "--quiet"], capture_output=True, text=True, timeout=240)
     assert proc.returncode in (0, 1), proc.stdout[-3000:] + proc.stderr[-3000:]  # 1: a hypothesis failed
     report = json.loads((out / "report.json").read_text())

@@ -13,11 +13,13 @@ from typer.testing import CliRunner
 
 from common.scenario import load_builtin
 from common.transport import free_loopback_port
-from deploy import report as R
-from deploy.cli import app, finish_run
-from deploy.export import export_mcap
-from deploy.fleet import run_fleet
-from deploy.report import generate, load_run
+from deploy.cli.main import app
+from deploy.launcher.fleet import run_fleet
+from deploy.outputs import report as R
+from deploy.outputs.export import export_mcap
+from deploy.outputs.render import generate
+from deploy.outputs.report import load_run
+from deploy.outputs.summary import finish_run
 from tests import helpers
 
 pytestmark = pytest.mark.integration

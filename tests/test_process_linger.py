@@ -10,7 +10,7 @@ from __future__ import annotations
 import signal
 import threading
 
-from deploy.process import LINGER_WAIT_S, _linger
+from deploy.launcher.process import LINGER_WAIT_S, _linger
 
 
 class CountingEvent(threading.Event):

@@ -1,8 +1,8 @@
 """`neurotwin report`: a run folder's ``report.json`` + ``flight.npz`` -> ``report.md`` and figure data.
 
 Everything here is pure (arrays and dictionaries in, arrays, dictionaries and markdown text out)
-except `load_run`, `snn_step_timing` (it measures wall time) and `generate`, which writes the
-folder's ``report.md`` and PNGs (`deploy.plots`). The markdown tables are written from column
+except `load_run` and `snn_step_timing` (it measures wall time); `deploy.outputs.render.generate`
+writes the folder's ``report.md`` and PNGs (`deploy.outputs.plots`). The markdown tables are written from column
 specs (`UAV_COLUMNS`, `FLEET_ROWS`, `BANDWIDTH_ROWS`) and `parse_markdown_tables` reads them back,
 which is how the tests check that report.md says what report.json says.
 
@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from common.geometry import obstacle_distances
 from common.records import FlightRecord, load_record
 from common.scenario import Scenario, ScenarioError, load_file
 
@@ -107,10 +108,8 @@ def obstacle_clearance(p: np.ndarray, scenario: Scenario | None) -> np.ndarray |
     """Per step and UAV, the distance to the nearest obstacle surface, (T, n); None without obstacles."""
     if scenario is None or not scenario.obstacles:
         return None
-    centers = np.array([o.center for o in scenario.obstacles])
-    radii = np.array([o.radius for o in scenario.obstacles])
-    d = np.linalg.norm(p[:, :, None, :] - centers[None, None], axis=-1) - radii
-    return d.min(axis=2)
+    t, n = p.shape[:2]
+    return obstacle_distances(p.reshape(t * n, 3), scenario.obstacles).min(axis=1).reshape(t, n)
 
 
 def base_targets(record: FlightRecord) -> np.ndarray:
@@ -392,7 +391,7 @@ def bandwidth_table(report: dict[str, Any]) -> str:
 
 def paper_table(report: dict[str, Any]) -> str | None:
     """Our spikes and utilization next to the paper's Table 4 / 6 (deploy15 / flock6), else None."""
-    from deploy.paper_tables import for_scenario
+    from deploy.outputs.paper_tables import for_scenario
 
     table = for_scenario(report.get("scenario", ""))
     if table is None:
@@ -480,7 +479,7 @@ def build_markdown(run: Run, uav: int, figures: Sequence[str] = (), timing: dict
             "## Per-UAV", "", uav_table(rep), ""]
     paper = paper_table(rep)
     if paper is not None:
-        from deploy.paper_tables import for_scenario
+        from deploy.outputs.paper_tables import for_scenario
 
         t = for_scenario(rep["scenario"])
         assert t is not None
@@ -515,24 +514,3 @@ def build_markdown(run: Run, uav: int, figures: Sequence[str] = (), timing: dict
         out.append("")
     out.append(f"Single-UAV figures show UAV {uav}.")
     return "\n".join(out) + "\n"
-
-
-# --------------------------------------------------------------------------- the command
-
-
-def generate(run_dir: str | Path, uav: int | None = None, plots: bool = True, timing: bool = True,
-             timing_repeats: int = 3) -> Path:
-    """Write ``report.md`` and the PNGs into a run folder; returns the report.md path."""
-    run = load_run(run_dir)
-    chosen = default_uav(run.report) if uav is None else uav
-    if not 1 <= chosen <= run.n:
-        raise RunError(f"--uav {chosen}: this run has UAVs 1..{run.n}")
-    figures: list[Path] = []
-    if plots:
-        from deploy.plots import write_plots
-
-        figures = write_plots(run, chosen)
-    t = snn_step_timing(run.scenario, run.record, chosen, timing_repeats) if timing and run.scenario else None
-    path = run.dir / "report.md"
-    path.write_text(build_markdown(run, chosen, [str(f) for f in figures], t), encoding="utf-8")
-    return path
