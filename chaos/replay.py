@@ -20,7 +20,7 @@ __all__ = ["WALL_KEYS", "comparable", "record_differences", "report_differences"
 
 # wall-clock entries of a report (dotted paths; "*" = every element of a list)
 WALL_KEYS = ("wall_s", "timings.startup_s", "timings.stepping_s", "timings.report_s", "timings.process_faults.*.t_s",
-             "chaos.runtime_faults.*.wall_t", "chaos.soak")
+             "timings.runtime_faults.*.wall_t", "runtime_faults.*.wall_t")
 
 
 def comparable(report: Mapping[str, Any]) -> Any:
@@ -88,7 +88,7 @@ def _diff(a: Any, b: Any, path: str, out: list[str], limit: int) -> None:
 def record_differences(a: FlightRecord, b: FlightRecord) -> list[str]:
     """The flight-record arrays that are not bit-identical (NaN where NaN), with how many entries differ."""
     out = []
-    for name in ("edge_p", "edge_v", "twin_p", "twin_v", "u", "u_hat", "targets", "spikes", "ref_sent", "mode"):
+    for name in FlightRecord.ARRAYS:
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         if x.shape != y.shape:
             out.append(f"{name}: shape {x.shape} vs {y.shape}")

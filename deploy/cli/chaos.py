@@ -8,6 +8,9 @@
 - ``chaos run FILE|NAME``: run an experiment on a fresh fleet (`deploy.launcher.fleet.run_fleet` with the
   plan and the process faults), write report.json (mode ``chaos``, with a ``chaos`` section) and
   exit 1 when the hypothesis did not hold;
+- ``chaos replay FILE|NAME [--runs N]``: run it N times with the same seeds and compare the runs
+  (report.json but for wall times, the flight record bit for bit); ``chaos compare A B`` compares
+  two run folders;
 - ``chaos matrix``: run the sweeps and write ``resilience.md``, ``resilience.json`` and
   ``resilience.png``.
 """
@@ -382,9 +385,25 @@ def print_verdict(report: dict[str, Any]) -> None:
     if tot:
         console.print("messages: " + ", ".join(f"{k} {v}" for k, v in tot.items() if v)
                       + f" ({ch.get('counts_source')})")
+    rp = ch.get("replay")
+    if rp is not None:
+        console.print("fault counts equal the plan replayed over the recorded stream" if rp.get("match") else
+                      "[yellow]fault counts differ from the plan replayed over the record:[/] "
+                      + "; ".join(rp.get("differences", [])[:5]))
+    for f in ch.get("faults", []):
+        if f.get("counts"):
+            console.print(f"fault {f.get('id')} ({f['kind']}, {f.get('target')}): "
+                          + ", ".join(f"{k} {v}" for k, v in f["counts"].items()))
     for r in ch.get("recovery", []):
-        rs = "never" if r["recovery_s"] is None else f"{r['recovery_s']:.2f} s"
-        console.print(f"heal at {r['heal_s']:.2f} s ({r['cause']}): recovered in {rs}")
+        if r["recovery_s"] is not None:
+            rs = f"recovered in {r['recovery_s']:.2f} s"
+        elif r.get("interrupted_by"):
+            rs = f"not recovered before {r['interrupted_by']} began"
+        else:
+            rs = "never recovered"
+        fresh = "" if r.get("fresh_s") is None else f"; fresh references after {r['fresh_s']:.2f} s"
+        uavs = r.get("uavs") or []
+        console.print(f"heal at {r['heal_s']:.2f} s ({r['cause']}, UAVs {','.join(map(str, uavs))}): {rs}{fresh}")
 
 
 @chaos_app.command("run")
@@ -429,6 +448,84 @@ def chaos_run(
         raise typer.Exit(SAFETY_EXIT)
     if failed:
         raise typer.Exit(1)
+
+
+def compare_run_dirs(a: Path, b: Path) -> tuple[list[str], list[str]]:
+    """What differs between two run folders: report.json (wall times left out) and flight.npz
+    (bit for bit); two empty lists: the second run is an exact replay of the first."""
+    from chaos.replay import record_differences, report_differences
+    from common.records import load_record
+
+    reports = [json.loads((d / "report.json").read_text(encoding="utf-8")) for d in (a, b)]
+    records = [load_record(d / "flight.npz")[0] for d in (a, b)]
+    return report_differences(*reports), record_differences(*records)
+
+
+@chaos_app.command("replay")
+def chaos_replay(
+    experiment: Annotated[str, typer.Argument(help="Experiment TOML file or built-in name (chaos list).")],
+    runs: Annotated[int, typer.Option("--runs", min=2, help="Runs of every point, each compared with the first.")]
+    = 2,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder (default runs/replay-<name>-<time>).")]
+    = None,
+    steps: Annotated[int | None, typer.Option("--steps", min=1, help="Override the experiment's steps.")] = None,
+    log_level: Annotated[str, typer.Option(help="Log level of the service processes.")] = "WARNING",
+) -> None:
+    """Run an experiment several times with the same seeds and compare: the same report.json (but
+    for wall times) and the same flight record, bit for bit? Exit 1 when a run differs."""
+    from chaos.experiment import load_experiment
+    from common.records import write_json_atomic
+    from common.scenario import ScenarioError
+
+    try:
+        exp = load_experiment(experiment)
+    except ChaosError as exc:
+        fail(str(exc))
+    base = out or Path("runs") / f"replay-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    summary: dict[str, Any] = {}
+    for point in exp.points():
+        folder = base / point.name.replace("@", "_")
+        dirs = [folder / f"run{i + 1}" for i in range(runs)]
+        for d in dirs:
+            try:
+                report = run_point(point, d, steps=steps, log_level=log_level, quiet=True)
+            except (ChaosError, ScenarioError) as exc:
+                fail(str(exc))
+            if report["chaos"].get("verdict") == "error":
+                fail(f"{point.name}: the fleet failed: {report['chaos'].get('error')}", code=1)
+        diffs = [compare_run_dirs(dirs[0], d) for d in dirs[1:]]
+        same = all(not r and not f for r, f in diffs)
+        summary[point.name] = {"runs": runs, "identical": same, "verdict": report["chaos"]["verdict"],
+                               "differences": [{"report": r, "record": f} for r, f in diffs]}
+        console.print(f"[bold]{point.name}[/]: {runs} runs "
+                      + ("[green]identical[/] (report.json but for wall times, flight record bit for bit)" if same
+                         else "[red]differ[/]"))
+        for i, (r, f) in enumerate(diffs):
+            for line in (r + f)[:10]:
+                console.print(f"  run {i + 2}: {line}")
+    write_json_atomic(base / "replay.json", {"experiment": exp.name, "points": summary})
+    console.print(f"comparison: {base / 'replay.json'}")
+    if not all(p["identical"] for p in summary.values()):
+        raise typer.Exit(1)
+
+
+@chaos_app.command("compare")
+def chaos_compare(
+    first: Annotated[Path, typer.Argument(help="A run folder.")],
+    second: Annotated[Path, typer.Argument(help="Another run folder (of the same experiment and seeds).")],
+) -> None:
+    """Is one run an exact replay of another? report.json but for wall times, the flight record
+    bit for bit; lists what differs and exits 1 if anything does."""
+    for d in (first, second):
+        if not (d / "report.json").is_file() or not (d / "flight.npz").is_file():
+            fail(f"{d}: not a run folder (no report.json and flight.npz)")
+    r, f = compare_run_dirs(first, second)
+    if not r and not f:
+        console.print("[green]identical[/]: report.json (but for wall times) and the flight record, bit for bit")
+        return
+    for line in r + f:
+        console.print(line)
+    raise typer.Exit(1)
 
 
 def violations_expected(exp: Any) -> bool:
