@@ -25,6 +25,7 @@ re-send what it published for it.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import OrderedDict
@@ -37,7 +38,7 @@ from common import auth, harness, protocol
 from common.clock import is_fixed_send_step
 from common.protocol import StateBatch
 from common.scenario import Scenario, dumps
-from common.shell import ServiceShell
+from common.shell import ServiceShell, realtime_step
 from common.transport import Transport
 
 log = logging.getLogger("neurotwin.cloud")
@@ -46,6 +47,9 @@ RECORD_CHUNK_STEPS = 250  # cloud-record chunk size (harness traffic, sent to th
 WAIT_S = 10.0  # longest wait for telemetry a tick names (then the twin runs on without it)
 CACHE_TICKS = 16  # ticks whose output is kept for re-sending
 GONE_GRACE_S = 2.0  # how long a tick waits for telemetry of a UAV whose token is gone, before giving it up
+# realtime: steps missed (a replan's CPU, a pause) are computed back to back, so the twin keeps
+# integrating and the edges get the newest reference; further behind than this the cloud jumps
+CATCH_UP_S = 5.0
 
 
 class CloudService(ServiceShell):
@@ -320,7 +324,22 @@ class CloudService(ServiceShell):
         gap = sc.schedule.max_silence if sc.schedule.kind == "event" else sc.schedule.period
         silent_after = 2 * gap + max(2, int(round(0.05 / sc.dt)))
         steps = min(start.steps, sc.steps)
-        for k in range(steps):
+        skip = max(1, int(CATCH_UP_S * start.speed / sc.dt))
+        # the record goes out every half second of wall time: a kill takes at most that much of it
+        chunk = max(1, min(self._chunk_steps, int(0.5 * start.speed / sc.dt)))
+        k = max(0, math.ceil(realtime_step(start, sc.dt, time.time())))  # > 0: started (again) mid-run
+        heard = set(sc.uav_ids) if k == 0 else set()  # mid-run: a twin is controlled once its edge is heard
+        if k > 0:
+            core.takeoff.release_all()  # a cloud started mid-run finds the fleet airborne
+            heard_at = dict.fromkeys(sc.uav_ids, k)
+            log.warning("started mid-run at step %d: each UAV is controlled once its telemetry comes", k)
+        while k < steps:
+            behind = realtime_step(start, sc.dt, time.time()) - k
+            if behind > skip:  # paused, or starved of CPU: on to the wall clock's step
+                self.flush_record()  # a record chunk holds contiguous steps
+                k = min(steps, math.ceil(k + behind))
+                log.warning("%.2f s behind the wall clock: jumped to step %d", behind * sc.dt / start.speed, k)
+                continue
             delay = start.epoch + k * period - time.time()
             if delay > 0 and stop.wait(delay):
                 break
@@ -332,13 +351,17 @@ class CloudService(ServiceShell):
                 used[uav] = batch.seq
                 heard_at[uav] = k
                 core.heard(uav - 1, batch.u_hat[-1], batch.ref_seq, batch.step0 + batch.n)
-                if sc.twin.sync or not core.active[uav - 1]:
+                # never send a sequence number the edge already has (a cloud restarted mid-run)
+                core.next_ref_seq[uav - 1] = max(core.next_ref_seq[uav - 1], batch.ref_seq + 1)
+                if sc.twin.sync or not core.active[uav - 1] or uav not in heard:
                     core.twin.reanchor(uav - 1, batch.p[-1], batch.v[-1])
+                heard.add(uav)
             for uav, at in heard_at.items():
                 if k - at > silent_after and not core.edges.silent[uav - 1]:
                     core.lost(uav - 1)
-            if core.set_active(np.array([u in alive for u in sc.uav_ids]), k):
-                log.warning("step %d: fleet is now %s, CVT re-planned", k, sorted(alive))
+            members = alive & heard
+            if core.set_active(np.array([u in members for u in sc.uav_ids]), k):
+                log.warning("step %d: fleet is now %s, CVT re-planned", k, sorted(members))
             self._out = []
             p_before, v_before = core.twin.p.copy(), core.twin.v.copy()
             cs = core.step(k)
@@ -351,7 +374,8 @@ class CloudService(ServiceShell):
                 self._put(protocol.ref_key(self.fleet, int(i) + 1), payload)
             self._record.append((k, k, 1, cs.u[None], cs.targets[None], np.stack([p_before, core.twin.p]),
                                  np.stack([v_before, core.twin.v]), cs.send[None], ref_bytes, ref_seq))
-            if len(self._record) >= self._chunk_steps:
+            if len(self._record) >= chunk:
                 self.flush_record()
+            k += 1
         self.flush_record()
 

@@ -34,6 +34,14 @@ from common.transport import Subscription, Token, Transport
 log = logging.getLogger("neurotwin.shell")
 
 STALL_S = 0.2  # a tick not ready this long is handed to the blocking path (which waits up to its timeout)
+# realtime: an edge this far behind the wall clock (it was paused, or started again mid-run) goes
+# on from the batch the clock is in instead of flying the steps it missed back to back
+REALTIME_SKIP_S = 0.5
+
+
+def realtime_step(start: harness.RealtimeStart, dt: float, now: float) -> float:
+    """The (fractional) step the wall clock is at, in a realtime run of step ``dt`` begun by ``start``."""
+    return (now - start.epoch) * start.speed / dt
 
 
 class ServiceShell:

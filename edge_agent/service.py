@@ -37,7 +37,7 @@ from common.clock import batch_plan, is_fixed_send_step
 from common.protocol import Reference, StateBatch
 from common.records import MODE_CODES
 from common.scenario import Scenario
-from common.shell import ServiceShell
+from common.shell import REALTIME_SKIP_S, ServiceShell, realtime_step
 from common.transport import Transport
 from edge_agent.agent import EdgeCore
 from edge_agent.checkpoint import CheckpointWriter, PlantFile, load_checkpoint, snapshot
@@ -90,6 +90,7 @@ class EdgeService(ServiceShell):
         self._log_modes = np.zeros(steps, dtype=np.uint8)
         self._log_tele = np.zeros(steps, dtype=np.int32)  # payload size of the telemetry first put at a step
         self._log_from = 0  # first step not yet sent in a flight-log chunk
+        self._log_chunk = LOG_CHUNK_STEPS
         self._log_seq = 0
         self._raster_steps: list[tuple[int, int]] = []  # (step, spikes) of every step with spikes
         self._raster_neurons: list[np.ndarray] = []
@@ -349,7 +350,7 @@ class EdgeService(ServiceShell):
             self._log_u_hat[step0:end], self._log_spikes[step0:end] = u_hat, spikes
             self._log_modes[step0:end] = modes
             self._log_tele[end - 1] = len(payload)
-            if end - self._log_from >= LOG_CHUNK_STEPS:
+            if end - self._log_from >= self._log_chunk:
                 self.flush_log(end)
         if self._plant is not None:
             self._plant.save(core)
@@ -374,9 +375,24 @@ class EdgeService(ServiceShell):
                 stop.wait(delay)
 
         steps = min(start.steps, self.scenario.steps)
+        dt = self.scenario.dt
+        skip = max(1, int(REALTIME_SKIP_S * start.speed / dt))
+        self._log_chunk = max(1, min(LOG_CHUNK_STEPS, int(0.5 * start.speed / dt)))  # a kill takes <= 0.5 s of it
+        until = -1  # skipping the batches that end by this step
         for seq, (k0, n) in enumerate(batch_plan(self.scenario.schedule, steps)):
             if stop.is_set():
                 return
+            if k0 + n > until:
+                now = realtime_step(start, dt, time.time())
+                # started (again) mid-run, or paused: on from the batch the wall clock is in
+                if (seq == 0 and now > k0 + n) or now - k0 > skip:
+                    log.warning("uav %d: %.2f s behind the wall clock at step %d: on from the current batch",
+                                self.uav, (now - k0) * dt / start.speed, k0)
+                    self.flush_log(self._step)
+                    until = int(now)
+            if k0 + n <= until:
+                self._log_from = self._step = k0 + n  # the steps skipped stay out of the flight log
+                continue
             self.run_steps(seq, k0, n, self._realtime_refs, pace)
         self.flush_log(steps)
         self.t.put(harness.edge_summary_key(self.fleet, self.uav), self.summary().encode())

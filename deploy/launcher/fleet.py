@@ -692,16 +692,26 @@ def _run_realtime(transport: ZenohTransport, rec: FleetRecorder, procs: ProcessG
     """Realtime: send the start signal, then watch the wall clock (progress, process faults) until
     every step's time has passed."""
     epoch = time.time() + 0.5
-    transport.put(harness.start_key(fleet),
-                  harness.RealtimeStart(epoch=epoch, speed=speed, steps=scenario.steps).encode())
+    start = harness.RealtimeStart(epoch=epoch, speed=speed, steps=scenario.steps).encode()
+    transport.put(harness.start_key(fleet), start)
     period = scenario.dt / speed
     applied: list[dict] = []
+    coming: set[str] = set()  # tokens of restarted processes: once they are up they get the start again
     while True:
         now_step = int((time.time() - epoch) / period)
         done = max(0, min(now_step, scenario.steps))
         rec.steps_done = done
         while faults and faults[0].step <= done:
-            applied.append(apply_process_fault(procs, argv, hosts, faults.pop(0), done))
+            fault = faults.pop(0)
+            applied.append(apply_process_fault(procs, argv, hosts, fault, done))
+            if fault.action == "restart" and fault.target != "router":
+                coming |= process_tokens(fault.target, hosts, fleet, rec)
+        if coming:
+            with rec.cond:
+                back = coming <= rec.alive
+            if back:  # a service started mid-run waits for the start signal, then joins at the current step
+                transport.put(harness.start_key(fleet), start)
+                coming = set()
         procs.check()
         if on_batch is not None and done > 0:
             on_batch(done, rec)
