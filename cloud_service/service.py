@@ -196,6 +196,8 @@ class CloudService(ServiceShell):
                 self._cond.wait(min(left, 0.5, GONE_GRACE_S / 4))
             self._need = None
             noted = {u for u, s in tick.need_states.items() if (u, s) in self._state_fates}
+            for old in [k for k in self._state_fates if k[1] < tick.seq - CACHE_TICKS]:
+                del self._state_fates[old]  # notes of telemetry no tick will name again
             # telemetry the chaos layer delayed or corrupted is not used even if it is here (its arrival
             # time would decide the run): that batch the twin runs open loop
             reports = {u: None if u in noted else self._states.get(u, {}).get(s) for u, s in tick.need_states.items()}

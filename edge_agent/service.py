@@ -48,6 +48,7 @@ LOG_CHUNK_STEPS = 250  # flight-log chunk size (harness traffic, sent to the rec
 CHECKPOINT_EVERY = 250  # steps between checkpoints (2.5 s of flight at dt = 0.01; each costs ~1.5 ms of CPU)
 WAIT_S = 10.0  # longest wait for a message the harness says must come (then step without it)
 CACHE_TICKS = 16  # telemetry kept for re-sending
+REFUSED_KEPT = 4096  # refused reference seqs remembered (a wait for an older one is long over)
 
 
 class EdgeService(ServiceShell):
@@ -65,8 +66,10 @@ class EdgeService(ServiceShell):
         self.resumed_from: int | None = None
         self.fleet_key = fleet_key  # None: references are not authenticated (no MAC/replay check)
         self._replay = auth.ReplayGuard()
-        self._refused: set[int] = set()  # seqs of authentic references refused as replays (settles waits)
-        self._refused_steps: set[int] = set()  # and their steps
+        # seqs (and steps) of authentic references refused as replays or old (settles waits); the
+        # newest REFUSED_KEPT only, so duplicates over a long run do not grow the process
+        self._refused: OrderedDict[int, None] = OrderedDict()
+        self._refused_steps: OrderedDict[int, None] = OrderedDict()
         self._refs: dict[int, Reference] = {}  # step -> on-time reference
         self._late: dict[int, Reference] = {}  # seq -> reference that arrived after its step
         self._fates: dict[int, harness.FateNote] = {}  # ref seq -> fate note
@@ -128,8 +131,7 @@ class EdgeService(ServiceShell):
             if why is not None:
                 self.stats.reject(protocol.ProtocolError(why, "replay"), "reference")
                 with self._cond:
-                    self._refused.add(ref.seq)
-                    self._refused_steps.add(ref.step)
+                    self._refuse(ref)
                     self._cond.notify_all()
                 self._pump()  # a refused reference settles a wait too
                 return
@@ -138,14 +140,20 @@ class EdgeService(ServiceShell):
             if ref.step < self._step or (note is not None and note.fate == "delayed"):
                 if ref.seq <= self._last_ref_seq:
                     self.stats.reject(protocol.ProtocolError("old reference (seq not newer)", "seq"), "reference")
-                    self._refused.add(ref.seq)  # a lockstep wait for this (delayed) reference is over
-                    self._refused_steps.add(ref.step)
+                    self._refuse(ref)  # a lockstep wait for this (delayed) reference is over
                 else:
                     self._late[ref.seq] = ref  # delayed: applied at its release step (lockstep), next step (realtime)
             else:
                 self._refs[ref.step] = ref
             self._cond.notify_all()
         self._pump()
+
+    def _refuse(self, ref: Reference) -> None:
+        """Note a refused reference (call with ``_cond`` held)."""
+        for kept, value in ((self._refused, ref.seq), (self._refused_steps, ref.step)):
+            kept[value] = None
+            if len(kept) > REFUSED_KEPT:
+                kept.popitem(last=False)
 
     def _on_manifest(self, key: str, payload: bytes) -> None:
         manifest = self.stats.decode(harness.decode_manifest, payload)
