@@ -9,7 +9,9 @@ control-link messages the service sends. The service never knows.
   passes untouched, and so does a control-link payload that does not decode.
 - A fault's decision depends only on (plan seed, fault id, link, message seq) and the message's
   time: in lockstep its step (``Reference.step``, ``StateBatch.step0 + n - 1``), windows and delays
-  in steps; in realtime seconds since ``epoch``.
+  in steps; in realtime simulated seconds since the run's start (the launcher's ``sim/start``:
+  its epoch and speed; until it comes, since ``epoch``), so a process started mid-run (a restart)
+  keeps the plan's windows where they are.
 - Lockstep: for every control message it drops, delays or corrupts, the link first publishes a
   `common.harness.FateNote` on ``sim/fate`` (same session, before the message), so a receiver's
   lockstep wait never hangs. A delayed message is released when the sender reaches its release
@@ -75,6 +77,7 @@ class ChaosTransport:
         self._faults: list[FaultSpec] = list(plan.in_units(self.units, dt).faults)
         self.clock = clock
         self.epoch = clock() if epoch is None else epoch
+        self.speed = 1.0  # realtime: simulated seconds per wall second (the run's start signal says)
         self.fate_notes = (mode == "lockstep") if fate_notes is None else fate_notes
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
@@ -107,6 +110,7 @@ class ChaosTransport:
             self._subs.append(inner.subscribe(cmd_key(fleet), self._on_command))
         self._releaser: threading.Thread | None = None
         if mode == "realtime":
+            self._subs.append(inner.subscribe(harness.start_key(fleet), self._on_start))
             self._releaser = threading.Thread(target=self._release_loop, name=f"chaos-release-{role}", daemon=True)
             self._releaser.start()
 
@@ -126,7 +130,11 @@ class ChaosTransport:
         """The link's time: lockstep the next step to come, realtime seconds since ``epoch``."""
         if self.mode == "lockstep":
             return float(max(self._horizon, self._tick_horizon) + 1)
-        return self.clock() - self.epoch
+        return self._t()
+
+    def _t(self) -> float:
+        """Realtime: simulated seconds since the run's start."""
+        return (self.clock() - self.epoch) * self.speed
 
     def _on_own_manifest(self, payload: bytes) -> None:
         """The sender (the cloud) finished a batch: release what is due by its last step."""
@@ -201,7 +209,7 @@ class ChaosTransport:
             if seq is not None and seq <= self._max_seq.get(name, -1):
                 c["resent"] += 1  # decided before: the same fate, counted once
                 fate, corrupter = self._decide(name, uav, kind, seq, float(step) if self.mode == "lockstep"
-                                               else self.clock() - self.epoch, size, count=False)
+                                               else self._t(), size, count=False)
                 if fate.drop:
                     return
                 if fate.intact or fate.delay > 0:  # a resend is not held back again
@@ -227,7 +235,7 @@ class ChaosTransport:
                 self._release(self._advance(step))
                 t = float(step)
             else:
-                t = self.clock() - self.epoch
+                t = self._t()
             fate, corrupter = self._decide(name, uav, kind, seq, t, size)
             if fate.intact:
                 c["delivered"] += 1
@@ -289,7 +297,7 @@ class ChaosTransport:
         if delay <= 0:
             self._send(key, payload, fate.copies)
             return
-        release = step + delay if self.mode == "lockstep" else self.clock() + delay
+        release = step + delay if self.mode == "lockstep" else self.clock() + delay / self.speed
         heapq.heappush(self._pending, (release, self._order, key, payload, fate.copies))
         self._order += 1
         if self.mode == "lockstep":
@@ -402,6 +410,15 @@ class ChaosTransport:
                 self._tick_horizon = max(self._tick_horizon, tick.step0 + tick.n - 1)
         if tick.stop:  # what the release changed, before the service's final chunks
             _quietly(self.publish_stats)
+
+    def _on_start(self, key: str, payload: bytes) -> None:
+        """Realtime: the run's start signal: its epoch and speed are the plan's time origin and scale."""
+        try:
+            start = harness.decode_start(payload)
+        except ProtocolError:
+            return
+        with self._lock:
+            self.epoch, self.speed = start.epoch, start.speed
 
     def _release_loop(self) -> None:
         with self._cond:

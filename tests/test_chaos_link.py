@@ -355,6 +355,26 @@ def test_realtime_delays_in_seconds_without_fate_notes() -> None:
         ct.close()
 
 
+def test_realtime_windows_count_from_the_runs_start_not_the_process_start() -> None:
+    # a process started 20 s into a run at speed 2 (a restart): its plan's partition [30, 40) is
+    # in simulated seconds since the run's start signal, not since the process came up
+    clock = FakeClock()
+    bus, ct, wire = setup('units = "seconds"\n[[faults]]\nkind = "partition"\nstart = 30.0\nend = 40.0',
+                          mode="realtime", clock=clock)
+    try:
+        bus.transport().put(H.start_key(FLEET), H.RealtimeStart(epoch=clock.t - 10.0, speed=2.0,
+                                                        steps=10_000).encode())
+        assert ct.now() == 20.0
+        ct.put(P.ref_key(FLEET, 1), ref(1, 0))  # simulated 20 s: before the window
+        clock.t += 6.0
+        ct.put(P.ref_key(FLEET, 1), ref(1, 1))  # 32 s: cut
+        clock.t += 5.0
+        ct.put(P.ref_key(FLEET, 1), ref(1, 2))  # 42 s: healed
+        assert wire.of("ref") == [("ref", 1, 0), ("ref", 1, 2)] and ct.counts("uav/1/ref")["dropped"] == 1
+    finally:
+        ct.close()
+
+
 def test_close_publishes_stats_and_counts_what_was_still_held() -> None:
     bus, ct, wire = setup('[[faults]]\nkind = "delay"\ndelay = 100')
     run_cloud(ct, 3)

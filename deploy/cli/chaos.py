@@ -11,6 +11,8 @@
 - ``chaos replay FILE|NAME [--runs N]``: run it N times with the same seeds and compare the runs
   (report.json but for wall times, the flight record bit for bit); ``chaos compare A B`` compares
   two run folders;
+- ``chaos soak --minutes M --seed S``: the fleet in realtime under a seeded schedule of every
+  fault kind (`chaos.soak`), each fault checked, every process's memory and descriptors watched;
 - ``chaos matrix``: run the sweeps and write ``resilience.md``, ``resilience.json`` and
   ``resilience.png``.
 """
@@ -526,6 +528,126 @@ def chaos_compare(
     for line in r + f:
         console.print(line)
     raise typer.Exit(1)
+
+
+@chaos_app.command("soak")
+def chaos_soak(
+    minutes: Annotated[float, typer.Option("--minutes", "-m", min=0.5, max=24 * 60,
+                                           help="Flight time of the soak.")] = 20.0,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the fault schedule and of every fault.")] = 0,
+    scenario: Annotated[str, typer.Option("--scenario", help="Built-in scenario whose fleet soaks.")] = "flock6",
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (default runs/soak-<time>).")] = None,
+    speed: Annotated[float, typer.Option("--speed", min=0.1, max=10, help="Simulated seconds per wall second.")]
+    = 1.0,
+    kinds: Annotated[list[str] | None, typer.Option("--kind", help="Only these fault kinds (repeatable; "
+                                                    "default every one).")] = None,
+    max_recovery: Annotated[float, typer.Option(help="Hypothesis: recovery after every fault (s).")] = 5.0,
+    max_deviation: Annotated[float, typer.Option(help="Hypothesis: twin-edge deviation outside faults (m).")] = 0.05,
+    max_tracking: Annotated[float, typer.Option(help="Hypothesis: rolling RMS |u - u_hat| outside faults.")] = 1.5,
+    sample_every: Annotated[float, typer.Option(help="Seconds between memory samples.")] = 30.0,
+    log_level: Annotated[str, typer.Option(help="Log level of the service processes.")] = "WARNING",
+    no_report: Annotated[bool, typer.Option("--no-report", help="Skip report.md and the plots.")] = False,
+) -> None:
+    """A soak: the fleet in realtime under a seeded random schedule of every fault kind (partitions
+    of one or several UAVs, loss and delay bursts, duplicates, reordering, corruption, a bandwidth
+    cap, edges killed or paused, the cloud killed, the router restarted), one fault at a time,
+    each checked against the hypothesis; reports each process's memory and file descriptors at
+    start and end. Writes report.json (with a ``soak`` section) and soak.md; exit 1 when a fault
+    did not hold, 3 on a safety violation."""
+    import dataclasses
+    import math
+
+    from chaos.experiment import Experiment, Hypothesis, ProcessFault, chaos_section, evaluate
+    from chaos.soak import NEMESES, fault_verdicts, memory_table, soak_markdown, soak_schedule, soak_summary
+    from common.records import write_json_atomic
+    from common.scenario import Flock, ScenarioError, resolve
+    from deploy.launcher.fleet import FleetError
+    from deploy.launcher.soak import run_soak
+    from deploy.outputs.loud import SAFETY_EXIT
+    from deploy.outputs.summary import finish_run, render_report
+
+    bad = [k for k in kinds or [] if k not in NEMESES]
+    if bad:
+        fail(f"--kind {', '.join(bad)}: not a fault kind (kinds: {', '.join(NEMESES)})")
+    try:
+        base = resolve(scenario, None, None)
+    except ScenarioError as exc:
+        fail(str(exc))
+    # the scenario's fleet, room, gains, SNN and schedule, hovering in its formation: a mission
+    # that moves (flock6's flock flies +x at 0.3 m/s) would leave its room long before the end
+    sc = dataclasses.replace(base, duration_s=60.0 * minutes, flock=Flock(), source_text="")
+    plan, timed, schedule = soak_schedule(seed, sc.duration_s, sc.n_uavs, kinds=tuple(kinds or NEMESES))
+    pfs = sorted((ProcessFault(int(math.floor(p.at / sc.dt + 0.5)), p.action, p.target) for p in timed),
+                 key=lambda f: f.step)
+    hyp = Hypothesis(min_separation_m="r_s", max_deviation_m=max_deviation, max_tracking_error=max_tracking,
+                     max_recovery_s=max_recovery, alive_at_end=True, settle_s=10.0)
+    run_dir = out or Path("runs") / f"soak-{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    console.print(f"soak: {sc.name}'s fleet hovering, {minutes:g} min in realtime x{speed:g}, {len(schedule)} "
+                  f"faults (seed {seed}) -> {run_dir}")
+    t0 = time.perf_counter()
+    last = [0.0]
+
+    def progress(done: int, rec: Any) -> None:
+        now = time.monotonic()
+        if now - last[0] >= 60.0:
+            last[0] = now
+            console.print(f"  {done * sc.dt / 60:.1f} of {minutes:g} min")
+
+    try:
+        result, samples = run_soak(sc, run_dir, plan, pfs, speed=speed, sample_every_s=sample_every,
+                                   log_level=log_level, on_batch=progress)
+    except FleetError as exc:
+        fail(f"the fleet failed: {exc}\n(logs in {run_dir / 'logs'})", code=1)
+    report = finish_run(sc, result, "soak", time.perf_counter() - t0, None, True, run_dir=run_dir,
+                        exit_on_violation=False)
+    applied = result.timings.get("process_faults") or []
+    done = [ProcessFault(int(a["step"]), a["action"], a["target"]) for a in applied]
+    steps_plan = plan.in_units("steps", sc.dt)
+    verdict = evaluate(hyp, report, result.record, r_s=sc.control.r_s, plan=steps_plan, process_faults=done,
+                       alive=result.timings.get("alive_at_end"),
+                       expected=["router", "cloud"] + [f"edge{u}" for u in sc.uav_ids])
+    from chaos.commands import ChaosStats, merge_stats
+
+    stats = merge_stats([ChaosStats(**x) for x in result.timings.get("chaos_stats") or []])
+    stats["source"] = "links"
+    exp = Experiment(name=f"soak-{seed}", title=f"soak of {minutes:g} min", plan=steps_plan, hypothesis=hyp)
+    report["chaos"] = chaos_section(exp, steps_plan, done, verdict, stats, sc.dt)
+    verdicts = fault_verdicts(schedule, verdict.heals, sc.dt, max_recovery)
+    for v in verdicts:  # what each link fault did, as the links counted it
+        v["counts"] = dict(stats["faults"].get(v["fault_id"], {})) if v["fault_id"] else {}
+    memory = memory_table(samples)
+    violations = len(report.get("fleet", {}).get("violations") or [])
+    soak = {"scenario": sc.name, "minutes": minutes, "seed": seed, "speed": speed,
+            "note": f"{sc.name}'s fleet (room, gains, SNN, schedule) hovering in its CVT formation, in realtime; "
+                    "one fault at a time, then a quiet gap to recover.",
+            "hypothesis": f"recovery <= {max_recovery:g} s after every fault; outside faults deviation <= "
+                          f"{max_deviation:g} m and tracking <= {max_tracking:g}; no pair below r_s "
+                          f"{sc.control.r_s:g} m; every process alive at the end",
+            "checks": report["chaos"]["checks"], "faults": verdicts, "memory": memory, "samples": samples,
+            "summary": soak_summary(verdicts, memory, violations)}
+    report["soak"] = soak
+    write_json_atomic(run_dir / "report.json", report)
+    (run_dir / "soak.md").write_text(soak_markdown(soak), encoding="utf-8")
+    if not no_report:
+        render_report(run_dir, timing=False)
+    s = soak["summary"]
+    table = Table("kind", "applied", "held", "worst recovery s")
+    for kind, k in sorted(s["by_kind"].items()):
+        table.add_row(kind, str(k["applied"]), str(k["held"]),
+                      "-" if k["worst_recovery_s"] is None else f"{k['worst_recovery_s']:.2f}")
+    console.print(table)
+    mem = Table("process", "pid", "RSS start MB", "RSS end MB", "growth MB", "fds start", "fds end")
+    for m in memory:
+        mem.add_row(m["name"], str(m["pid"]), f"{m['rss_start_mb']:.1f}", f"{m['rss_end_mb']:.1f}",
+                    f"{m['rss_growth_mb']:+.1f}", str(m["fds_start"]), str(m["fds_end"]))
+    console.print(mem)
+    console.print(f"{s['faults']} faults, {s['held']} held; {s['violations']} safety violations; checks: "
+                  + ", ".join(f"{c['name']} {'ok' if c['ok'] else 'FAILED'}" for c in soak["checks"])
+                  + f"; soak.md in {run_dir}")
+    if violations:
+        raise typer.Exit(SAFETY_EXIT)
+    if s["held"] < s["faults"] or not verdict.ok:
+        raise typer.Exit(1)
 
 
 def violations_expected(exp: Any) -> bool:

@@ -179,6 +179,16 @@ class ProcessGroup:
         found = [p for p in self.procs if p.name == name]
         return found[-1] if found else None
 
+    def live_pids(self) -> dict[str, int]:
+        """Process name -> pid of every process of this group alive now (the newest of each name)."""
+        newest: dict[str, ManagedProcess] = {}
+        for p in self.procs:
+            newest[p.name] = p
+        out = {name: p.popen.pid for name, p in newest.items() if p.popen.poll() is None}
+        if self.zygote is not None:
+            out["zygote"] = self.zygote.pid
+        return out
+
     def deaths(self) -> list[ManagedProcess]:
         """Processes that exited without being told to."""
         return [p for p in self.procs if not p.planned_exit and p.popen.poll() is not None
@@ -237,6 +247,7 @@ class FleetRecorder:
         self._cloud_key = protocol.cloud_alive_key(fleet)
         self.cloud_epoch = 0  # appearances of the cloud's token seen
         self.steps_done = 0
+        self.live_pids: Callable[[], dict[str, int]] = dict  # the launcher's processes now (set by run_fleet)
         self.subs = [
             transport.subscribe(harness.progress_key(fleet), self._on_manifest),
             transport.subscribe(harness.edge_ack_key(fleet, "*"), self._on_ack),
@@ -513,6 +524,7 @@ def run_fleet(
         transport = ZenohTransport.connect([endpoint], lease_ms=lease_ms)
         recorder = FleetRecorder(transport, scenario, fleet)
         procs.recorder = recorder
+        recorder.live_pids = procs.live_pids
         wanted = {protocol.cloud_alive_key(fleet)} | {protocol.uav_alive_key(fleet, u) for u in ids}
         rec = recorder
         recorder.wait(lambda: wanted <= rec.alive, START_TIMEOUT_S, procs, "every service's liveliness token")
