@@ -169,17 +169,46 @@ def _model_args(model: Any) -> dict[str, Any]:
     return {p: getattr(model, p) for p in model.PARAMS}
 
 
-def resolve_experiment(exp: Experiment, dt: float, steps: int) -> tuple[ChaosPlan, list[ProcessFault]]:
+def resolve_experiment(exp: Experiment, dt: float, steps: int,
+                       n_uavs: int | None = None) -> tuple[ChaosPlan, list[ProcessFault]]:
     """The experiment's chaos plan in steps and its process faults at steps, for a run of ``steps``
-    steps of ``dt``. A process fault past the end of the run is an error."""
+    steps of ``dt`` (of a fleet of ``n_uavs``, when given). Errors (`ChaosError` naming the
+    field, after the experiment's source): a fault that starts, or a process fault due, at or
+    past the end of the run; a UAV (``uav``, ``uavs``, a ``key`` naming one, an ``edge:<id>``
+    target) the fleet does not have."""
+    try:
+        return _resolve(exp, dt, steps, n_uavs)
+    except ChaosError as e:
+        raise ChaosError(e.reason, f"{exp.source}: {e.field}" if exp.source else e.field) from None
+
+
+def _resolve(exp: Experiment, dt: float, steps: int, n_uavs: int | None) -> tuple[ChaosPlan, list[ProcessFault]]:
     plan = exp.plan.in_units("steps", dt)
+    ids = "" if n_uavs is None else f"UAVs 1-{n_uavs}" if n_uavs > 1 else "UAV 1"
+    for i, (f, g) in enumerate(zip(exp.plan.faults, plan.faults, strict=True)):
+        where = f"method.faults[{i}]"
+        if g.window.start >= steps:
+            raise ChaosError(f"starts at {f.window.start:g} {exp.plan.units}, at or past the end of the run "
+                             f"({steps} steps)", f"{where}.start")
+        if n_uavs is None:
+            continue
+        bad = sorted(u for u in (f.target.uavs or ()) if u > n_uavs)
+        if bad:
+            field = "uav" if len(f.target.uavs or ()) == 1 else "uavs"
+            raise ChaosError(f"no UAV {', '.join(map(str, bad))} in the fleet ({ids})", f"{where}.{field}")
+        key_uavs = _target_uavs(replace(f.target, uavs=None)) if f.target.key is not None else None
+        if key_uavs and max(key_uavs) > n_uavs:
+            raise ChaosError(f"names UAV {max(key_uavs)}, not in the fleet ({ids})", f"{where}.key")
     pfs = []
     for i, p in enumerate(exp.processes):
         step = int(math.floor(p.at / dt + 0.5)) if exp.units == "seconds" else int(p.at)
         if step >= steps:
             raise ChaosError(f"at {p.at:g} {exp.units} is past the end of the run ({steps} steps)",
                              f"method.processes[{i}].at")
-        pfs.append(ProcessFault(step, p.action, p.target))  # type: ignore[arg-type]
+        fault = ProcessFault(step, p.action, p.target)  # type: ignore[arg-type]
+        if n_uavs is not None and fault.uav is not None and fault.uav > n_uavs:
+            raise ChaosError(f"no UAV {fault.uav} in the fleet ({ids})", f"method.processes[{i}].target")
+        pfs.append(fault)
     return plan, sorted(pfs, key=lambda f: f.step)
 
 

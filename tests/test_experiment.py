@@ -100,6 +100,24 @@ def test_experiment_model_and_resolution() -> None:
         resolve_experiment(exp, DT, 650)
 
 
+@pytest.mark.parametrize(("body", "field", "reason"), [
+    ('[[method.faults]]\nkind = "partition"\nuav = 999\nstart = 1.0', "method.faults[0].uav", "no UAV 999"),
+    ('[[method.faults]]\nkind = "loss"\nrate = 0.1\nuavs = [2, 7, 9]', "method.faults[0].uavs", "no UAV 7, 9"),
+    ('[[method.faults]]\nkind = "loss"\nrate = 0.1\nkey = "uav/12/ref"', "method.faults[0].key", "names UAV 12"),
+    ('[[method.faults]]\nkind = "loss"\nrate = 0.1\nstart = 10.0', "method.faults[0].start", "past the end"),
+    ('[[method.processes]]\nat = 2.0\naction = "kill"\ntarget = "edge:9"', "method.processes[0].target",
+     "no UAV 9 in the fleet (UAVs 1-6)"),
+])
+def test_an_experiment_that_does_not_fit_its_fleet_is_refused_naming_the_field(body, field, reason) -> None:
+    exp = loads_experiment('name = "x"\nunits = "seconds"\n' + body, "x.toml")
+    with pytest.raises(ChaosError) as e:
+        resolve_experiment(exp, DT, 600, n_uavs=6)
+    assert e.value.field == f"x.toml: {field}" and reason in e.value.reason
+    ok = loads_experiment('name = "x"\nunits = "seconds"\n[[method.faults]]\nkind = "loss"\nrate = 0.1\n'
+                          'key = "uav/*/ref"\nuavs = [6]', "x.toml")
+    assert resolve_experiment(ok, DT, 600, n_uavs=6)[0].faults[0].target.uavs == {6}
+
+
 @pytest.mark.parametrize(("old", "new", "field"), [
     ("max_deviation_m = 0.05", "max_deviation_m = -1", "hypothesis.max_deviation_m"),
     ('min_separation_m = "r_s"', 'min_separation_m = "big"', "hypothesis.min_separation_m"),

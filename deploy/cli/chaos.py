@@ -306,7 +306,7 @@ def run_point(exp: Any, run_dir: Path, *, steps: int | None = None, log_level: s
 
     sc = resolve(exp.scenario, Path(exp.scenario_file) if exp.scenario_file else None, None)
     sc = sc.with_steps(steps or exp.steps)
-    plan, pfs = resolve_experiment(exp, sc.dt, sc.steps)
+    plan, pfs = resolve_experiment(exp, sc.dt, sc.steps, sc.n_uavs)
     run_dir.mkdir(parents=True, exist_ok=True)
     plan_path = run_dir / "chaos_plan.toml"
     plan_path.write_text(plan.dumps(), encoding="utf-8")
