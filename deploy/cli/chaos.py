@@ -598,6 +598,8 @@ def chaos_soak(
                                    log_level=log_level, on_batch=progress)
     except FleetError as exc:
         fail(f"the fleet failed: {exc}\n(logs in {run_dir / 'logs'})", code=1)
+    except KeyboardInterrupt:
+        fail("interrupted; every process was stopped", code=130)
     report = finish_run(sc, result, "soak", time.perf_counter() - t0, None, True, run_dir=run_dir,
                         exit_on_violation=False)
     applied = result.timings.get("process_faults") or []
