@@ -341,8 +341,8 @@ def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, d: np.ndarray,
     for k_ob in np.unique(ok):
         rows = np.flatnonzero(ok == k_ob)
         ob = obstacles[int(k_ob)]
-        lo, hi = ob.bounds(-math.inf, math.inf)
-        extent = float(np.max(np.minimum(hi - lo, 1e6)))
+        lo, hi = ob.bounds()
+        extent = float(np.max(hi[:2] - lo[:2]))  # the search moves horizontally (s - f has no z)
         k_max = int(math.ceil(2.0 * (extent + control.r_d) / step)) + 1
         kk = np.arange(1, k_max + 1, dtype=np.float64)
         cand = p[ui[rows]][:, None, :] + kk[None, :, None] * disp_dir[rows][:, None, :]  # (m, K, 3)
@@ -575,14 +575,15 @@ def control_terms(
     control: Control,
     obstacles: Sequence[Obstacle] = (),
     room: Room | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(u_form, u_safe), both (n, 3): eq. 7 toward the targets (Table 2's waypoints replacing the
-    targets of UAVs that detect an obstacle) and the safety terms: eq. 8-9 between UAVs, our
-    eq. 8-9 against obstacle surfaces (``control.obstacle_repulsion``) and against the room's
-    faces (``room``; the geofence)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u_form, u_pairs, u_surfaces), each (n, 3): eq. 7 toward the targets (Table 2's waypoints
+    replacing the targets of UAVs that detect an obstacle), eq. 8-9 between UAVs, and our eq. 8-9
+    against obstacle surfaces (``control.obstacle_repulsion``) and the room's faces (``room``; the
+    geofence)."""
     p, v = _as_array(p), _as_array(v)
     use_targets = _as_array(targets)
-    u_safe = _pair_terms(p, v, control)
+    u_pairs = _pair_terms(p, v, control)
+    u_surf = np.zeros_like(u_pairs)
     if obstacles:
         d, normal = geometry.obstacle_surface(p, obstacles)
         # detection needs d < r_d and the safety term d < r_o < r_d: when no UAV is that close to
@@ -590,10 +591,22 @@ def control_terms(
         if _ANY(d < control.r_d, axis=None):
             use_targets, _ = _waypoints(p, v, use_targets, d, normal, obstacles, control)
             if control.obstacle_repulsion:
-                u_safe = u_safe + _surface_push(v, d, normal, control)
+                u_surf = _surface_push(v, d, normal, control)
     if room is not None:
-        u_safe = u_safe + wall_repulsion(p, v, room, control)
-    return formation_control(p, v, use_targets, v_ref, control.kp, control.kv), u_safe
+        u_surf = u_surf + wall_repulsion(p, v, room, control)
+    return formation_control(p, v, use_targets, v_ref, control.kp, control.kv), u_pairs, u_surf
+
+
+def prioritised(u_pairs: np.ndarray, u_surf: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
+    """The three terms inside u_max, in order of priority: eq. 8-9 between UAVs first (their
+    spring's zero gap, r_s, is the violation; a surface's is r_s short of it), then the surfaces,
+    then the formation (nested `saturate_with_priority`; plain eq. 10 wherever the sum fits)."""
+    if u_max <= 0:
+        return u_pairs + u_surf + u_form
+    total = u_pairs + u_surf + u_form
+    if not _ANY(_sqnorm(total) > u_max * u_max, axis=None):
+        return total
+    return saturate_with_priority(u_pairs, saturate_with_priority(u_surf, u_form, u_max), u_max)
 
 
 def control_law(
@@ -606,13 +619,13 @@ def control_law(
     room: Room | None = None,
 ) -> np.ndarray:
     """Eq. 10 inside the envelope: u = u_f + u_c (+ our obstacle and wall terms), (n, 3), with
-    |u_i| <= ``control.u_max`` and the safety terms first (`saturate_with_priority`).
+    |u_i| <= ``control.u_max`` and the safety terms first (`prioritised`).
 
     ``targets`` are the formation targets c_v (eq. 7), ``v_ref`` the flock velocity ((3,) or
     (n, 3)). Detected obstacles replace targets by avoidance waypoints (Table 2).
     """
-    u_form, u_safe = control_terms(p, v, targets, v_ref, control, obstacles, room)
-    return saturate_with_priority(u_safe, u_form, control.u_max)
+    u_form, u_pairs, u_surf = control_terms(p, v, targets, v_ref, control, obstacles, room)
+    return prioritised(u_pairs, u_surf, u_form, control.u_max)
 
 
 def min_pair_distance(p: np.ndarray) -> float:

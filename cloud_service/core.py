@@ -24,7 +24,7 @@ import numpy as np
 from cloud_service.control import control_law
 from cloud_service.formation import FormationPlan
 from cloud_service.schedule import ReferenceSchedule
-from cloud_service.takeoff import TakeoffPlan
+from cloud_service.takeoff import TakeoffPlan, climb_height, climb_reference
 from cloud_service.twin import EdgeModel, VirtualTwin
 from common.envelope import Envelope
 from common.scenario import Scenario
@@ -51,7 +51,8 @@ class CloudCore:
         self.plan = plan or FormationPlan.build(scenario)
         pads = scenario.start_positions()
         self.twin = VirtualTwin(pads, Envelope.of(scenario))
-        self.takeoff = TakeoffPlan(pads, scenario.control.r_s, scenario.dt)
+        self.takeoff = TakeoffPlan(pads, scenario.control.r_s, scenario.dt, floor=scenario.room.floor,
+                                   climb_height=climb_height(scenario.control))
         self.edges = EdgeModel(scenario.n_uavs, max(1, int(round(scenario.failsafe.silence_s / scenario.dt))),
                                scenario.failsafe.kv_hold)
         self.schedule = ReferenceSchedule(scenario.schedule, scenario.n_uavs)
@@ -90,7 +91,12 @@ class CloudCore:
             # avoided like any other UAV), but is not controlled
             u[~self.active] = 0.0
         if not self.takeoff.done:
-            u[~self.takeoff.update(self.twin.p)] = 0.0  # held on its pad until its wave goes
+            u[~self.takeoff.update(self.twin.p, targets[:, 2])] = 0.0  # held on its pad until its wave goes
+            climbing = self.takeoff.climbing & self.active
+            if climbing.any():
+                goal = np.broadcast_to(self.takeoff.goal(targets[:, 2]), (sc.n_uavs,))
+                u[climbing] = climb_reference(self.twin.p[climbing], self.twin.v[climbing], goal[climbing],
+                                              sc.control)
         send = self.schedule.select(step, u, self.active)
         flown = self.edges.apply(step, u, self.twin.v)
         if not self._all_active and flown is not u:

@@ -11,13 +11,26 @@ flying ones. A UAV not yet released is held on its pad (u = 0); the others avoid
 neighbour. ``WAVE_TIMEOUT_S`` bounds a wave's wait (a target right above a pad would otherwise
 hold the rest back forever).
 
-Pads at least r_s apart make a single wave: everything flies at step 0, as without this module.
+A released UAV first *climbs*: straight up from its pad (horizontal velocity damped, eq. 7's
+climb at half v_max, inside u_max) until it is `climb_height` above the floor, where the floor's
+safety term leaves half the budget to the rest of the law, or at a lower target's altitude.
+Only then does the full law (formation, eq. 8-9, walls) steer it. UAVs of one wave climb side by
+side at their pads' horizontal distance (>= r_s), so they cannot meet; a UAV flying past a
+climbing one avoids it like any neighbour. Without the climb a UAV on a pad near a wall or a
+neighbour would be pushed sideways along the floor by a saturated safety term with no budget
+left to leave it.
+
+Pads at least r_s apart make a single wave; pads at or above ``climb_height`` need no climb.
 The report says when take-off ended (the first step with every pair at least r_s apart).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from common.scenario import Control, surface_range
 
 #: Longest wait (s) for the previous waves to clear the pads before the next wave goes anyway.
 WAVE_TIMEOUT_S = 4.0
@@ -39,10 +52,41 @@ def waves(pads: np.ndarray, r_s: float) -> np.ndarray:
     return wave
 
 
-class TakeoffPlan:
-    """Which UAVs may fly at each step; stepped by the cloud with its twin's positions."""
+def climb_height(control: Control) -> float:
+    """Where a climb from the floor ends: the height at which the floor's safety term (eq. 9 at
+    the floor, range r_o, shifted profile) is down to half the budget u_max,
+    h = r_s + sqrt(kc1 / (u_max / 2 + kc1 / (r_o - r_s)^2)); r_s without a limit or a spring."""
+    r_o = surface_range(control)
+    if control.u_max <= 0 or control.kc1 <= 0:
+        return control.r_s
+    return control.r_s + math.sqrt(control.kc1 / (0.5 * control.u_max + control.kc1 / (r_o - control.r_s) ** 2))
 
-    def __init__(self, pads: np.ndarray, r_s: float, dt: float):
+
+def climb_reference(p: np.ndarray, v: np.ndarray, goal_z: np.ndarray, control: Control) -> np.ndarray:
+    """The climb's acceleration (m, 3) for UAVs at ``p``, ``v`` (m, 3) toward the heights
+    ``goal_z`` (m,): horizontal velocity damped (-Kv v_xy); vertically a speed profile
+    v_z* = min(v_max / 2, sqrt(u_max (goal - z))) (up at half speed, braking at u_max / 2 so it
+    arrives at rest), tracked with gain Kv_z; |u| <= u_max."""
+    kv = np.asarray(control.kv)
+    rest = np.maximum(goal_z - p[:, 2], 0.0)
+    v_up = np.minimum(0.5 * control.v_max, np.sqrt(control.u_max * rest)) if control.u_max > 0 else rest
+    u = np.empty_like(p)
+    u[:, 0] = -kv[0] * v[:, 0]
+    u[:, 1] = -kv[1] * v[:, 1]
+    u[:, 2] = kv[2] * (v_up - v[:, 2])
+    if control.u_max > 0:
+        norm = np.linalg.norm(u, axis=1)
+        over = norm > control.u_max
+        u[over] *= (control.u_max / norm[over])[:, None]
+    return u
+
+
+class TakeoffPlan:
+    """Which UAVs may fly at each step, and which are still climbing from their pads; stepped by
+    the cloud with its twin's positions and velocities."""
+
+    def __init__(self, pads: np.ndarray, r_s: float, dt: float, floor: float = 0.0,
+                 climb_height: float = 0.0):
         self.pads = np.asarray(pads, dtype=np.float64)
         self.r_s = r_s
         self.wave = waves(self.pads, r_s)
@@ -51,27 +95,49 @@ class TakeoffPlan:
         self.released = self.wave == 0
         self._timeout_steps = max(1, int(round(WAVE_TIMEOUT_S / dt)))
         self._since = 0
+        self.floor = floor
+        self.climb_height = climb_height
+        self._to_climb = self.pads[:, 2] - floor < climb_height  # (n,) still to climb or climbing
+        self._climbing = self._to_climb & self.released
 
     @property
     def done(self) -> bool:
-        return self.current >= self.n_waves - 1
+        return self.current >= self.n_waves - 1 and not self._to_climb.any()
+
+    def goal(self, target_z: np.ndarray | None) -> np.ndarray | float:
+        """The height (m, absolute) each climb ends at: `climb_height` above the floor, or the
+        target's altitude ``target_z`` (n,) when that is lower."""
+        top = self.floor + self.climb_height
+        return top if target_z is None else np.minimum(top, target_z)
+
+    @property
+    def climbing(self) -> np.ndarray:
+        """(n,) bool: released and climbing (read it, do not modify it)."""
+        return self._climbing
 
     def release_all(self) -> None:
-        """Every wave flies (a cloud that resumes a run mid-flight)."""
+        """Every wave flies and nobody climbs (a cloud that resumes a run mid-flight)."""
         self.current = max(self.n_waves - 1, 0)
         self.released = np.ones_like(self.released)
+        self._to_climb = np.zeros_like(self._to_climb)
+        self._climbing = self._to_climb
 
-    def update(self, positions: np.ndarray) -> np.ndarray:
+    def update(self, positions: np.ndarray, target_z: np.ndarray | None = None) -> np.ndarray:
         """Release the next wave when the flying UAVs are clear of the occupied pads (or its wait
-        timed out); returns ``released`` (n,) bool (read it, do not modify it)."""
-        if self.done:
-            return self.released
-        self._since += 1
-        waiting = ~self.released
-        flying = np.flatnonzero(self.released)
-        gap = np.linalg.norm(positions[flying][:, None, :] - self.pads[waiting][None, :, :], axis=-1)
-        if gap.size == 0 or gap.min() >= self.r_s or self._since >= self._timeout_steps:
-            self.current += 1
-            self.released = self.wave <= self.current
-            self._since = 0
+        timed out), end the climbs that reached their `goal` (``target_z`` (n,): the targets'
+        altitudes); returns ``released`` (n,) bool (read it, do not
+        modify it)."""
+        if self._to_climb.any():
+            height = positions[:, 2] - self.floor
+            self._to_climb = self._to_climb & ~(self.released & (height >= self.goal(target_z) - self.floor - 1e-3))
+        if self.current < self.n_waves - 1:
+            self._since += 1
+            waiting = ~self.released
+            flying = np.flatnonzero(self.released)
+            gap = np.linalg.norm(positions[flying][:, None, :] - self.pads[waiting][None, :, :], axis=-1)
+            if gap.size == 0 or gap.min() >= self.r_s or self._since >= self._timeout_steps:
+                self.current += 1
+                self.released = self.wave <= self.current
+                self._since = 0
+        self._climbing = self._to_climb & self.released
         return self.released

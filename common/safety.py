@@ -7,7 +7,10 @@ What counts (DESIGN.md "Safe anywhere"), on the edge positions (where the UAVs r
   it are reported as ``pad_pairs_below_r_s``, not as violations;
 - **separation**: a pair closer than r_s after take-off;
 - **obstacle**: a UAV inside an obstacle (signed surface distance < 0);
-- **wall / floor / ceiling**: a UAV outside the room's face.
+- **wall / ceiling**: a UAV outside the room's face;
+- **floor**: a UAV below the floor, or back on it after it had lifted off (climbed r_s above it):
+  the plant stops a UAV on the floor (`common.envelope.ground`), so touching it is the crash.
+  The floor clearance is measured from each UAV's lift-off on.
 
 Each violation is one event per pair (or UAV and surface) and contiguous interval: its start
 time, who, and the smallest distance in the interval.
@@ -76,12 +79,18 @@ def safety_events(scenario: Scenario, p: np.ndarray, dt: float, separation: np.n
     faces = np.full((T * n, 6), np.inf)
     faces[ok] = geometry.face_distances(flat[ok], scenario.room)
     faces = faces.reshape(T, n, 6)
+    floor = faces[:, :, 4].copy()
+    airborne = np.maximum.accumulate(np.nan_to_num(floor, nan=-np.inf) >= r_s, axis=0)
+    touched = airborne & (floor <= 0.0)
+    faces[:, :, 4] = np.where(airborne | (floor < 0.0), floor, np.inf)
     obs = np.full((T * n, len(scenario.obstacles)), np.inf)
     if scenario.obstacles:
         obs[ok] = geometry.obstacle_distances(flat[ok], scenario.obstacles)
     obs = obs.reshape(T, n, -1)
     surface_hits: dict[tuple, list[tuple[int, float]]] = {}
-    for k, i, f in zip(*np.nonzero(faces < 0.0), strict=True):
+    outside = faces < 0.0
+    outside[:, :, 4] |= touched
+    for k, i, f in zip(*np.nonzero(outside), strict=True):
         surface_hits.setdefault(("face", int(i), int(f)), []).append((int(k), float(faces[k, i, f])))
     for k, i, o in zip(*np.nonzero(obs < 0.0), strict=True):
         surface_hits.setdefault(("obstacle", int(i), int(o)), []).append((int(k), float(obs[k, i, o])))

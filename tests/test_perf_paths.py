@@ -74,11 +74,12 @@ def _plain_control_law(p, v, targets, v_ref, control, obstacles):
     term toward Table 2's waypoints, the safety terms, saturated with the safety terms first."""
     use, _ = C.obstacle_waypoints(p, v, targets, obstacles, control)
     form = C.formation_control(p, v, use, v_ref, control.kp, control.kv)
-    safe = C.collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2,
-                                 control.collision_profile, method="tree")
+    pairs = C.collision_avoidance(p, v, control.r_s, control.r_d, control.kc1, control.kc2,
+                                  control.collision_profile, method="tree")
+    surf = np.zeros_like(pairs)
     if obstacles and control.obstacle_repulsion:
-        safe = safe + C.obstacle_repulsion(p, v, obstacles, control)
-    return C.saturate_with_priority(safe, form, control.u_max)
+        surf = surf + C.obstacle_repulsion(p, v, obstacles, control)
+    return C.prioritised(pairs, surf, form, control.u_max)
 
 
 @settings(max_examples=60, deadline=None)
