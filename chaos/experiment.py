@@ -111,6 +111,10 @@ class Hypothesis:
     max_tracking_error: float | None = None
     max_recovery_s: float | None = None
     alive_at_end: bool = True
+    # |u| of every reference and every flown edge acceleration within this (m/s^2; "u_max": the
+    # scenario's envelope); and at most this many safety violations (report.json fleet.violations)
+    max_u: float | str | None = "u_max"
+    max_violations: int | None = 0
     settle_s: float = 1.0
     window_s: float = 0.5
     hold_s: float = 1.0
@@ -245,6 +249,8 @@ def _build(r: Reader, source: str) -> Experiment:
         max_tracking_error=h.number("max_tracking_error", None, ge=0),
         max_recovery_s=h.number("max_recovery_s", None, ge=0),
         alive_at_end=h.boolean("alive_at_end", True),
+        max_u=_max_u(h),
+        max_violations=_max_violations(h),
         settle_s=h.number("settle_s", 1.0, ge=0),
         window_s=h.number("window_s", 0.5, gt=0),
         hold_s=h.number("hold_s", 1.0, ge=0),
@@ -297,6 +303,19 @@ def _build(r: Reader, source: str) -> Experiment:
     return Experiment(name=name, title=title, description=description, scenario=scenario,
                       scenario_file=scenario_file, steps=steps, units=units, plan=plan, processes=tuple(processes),
                       hypothesis=hyp, sweep=sweep, source=source)
+
+
+def _max_u(h: Any) -> float | str | None:
+    """``max_u``: "u_max" (default), a number >= 0, or false (not checked)."""
+    raw = h.raw("max_u", "u_max")
+    if raw is False:
+        return None
+    return "u_max" if raw == "u_max" else h.number("max_u", ge=0)
+
+
+def _max_violations(h: Any) -> int | None:
+    """``max_violations``: a whole number >= 0 (default 0), or false (not checked)."""
+    return None if h.raw("max_violations", 0) is False else h.integer("max_violations", 0, ge=0)
 
 
 def _check_process_sequence(processes: list[TimedProcessFault], where: str) -> None:
@@ -521,6 +540,18 @@ def evaluate(hypothesis: Hypothesis, report: Mapping[str, Any], record: FlightRe
         sep = fleet.get("min_separation_after_takeoff_m", fleet.get("min_separation_m"))
         checks.append(Check("min_separation_m", bound, sep, sep is None or sep >= bound,
                             "after take-off" + (" (r_s)" if h.min_separation_m == "r_s" else "")))
+    fleet = report.get("fleet", {})
+    if h.max_u is not None:
+        bound = fleet.get("u_max") if h.max_u == "u_max" else float(h.max_u)
+        worst = max(float(fleet.get("max_u_cloud", 0.0)), float(fleet.get("max_u_edge", 0.0)))
+        ok = bound is None or bound <= 0 or worst <= bound * (1 + 1e-9)
+        checks.append(Check("max_u", bound, worst, ok, "cloud references and edge accelerations, whole run"
+                            + (" (u_max)" if h.max_u == "u_max" else "")))
+    if h.max_violations is not None:
+        listed = fleet.get("violations") or []
+        kinds = sorted({v.get("kind", "?") for v in listed})
+        checks.append(Check("max_violations", h.max_violations, len(listed), len(listed) <= h.max_violations,
+                            ", ".join(kinds) if kinds else "none"))
     steady = _steady_mask(steps, dist, heals, int(round(h.settle_s / dt)))
     for name, bound, series in (("max_deviation_m", h.max_deviation_m, dev),
                                 ("max_tracking_error", h.max_tracking_error, trk)):

@@ -108,3 +108,21 @@ def test_a_hypothesis_that_does_not_hold_exits_1(tmp_path):
     assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
     report = json.loads((out / "report.json").read_text())
     assert report["chaos"]["verdict"] == "deviated" and report["chaos"]["ok"] is False
+
+
+def test_long_partition_then_heal_in_the_flock_stays_inside_the_envelope(tmp_path):
+    """The built-in partition_heal: UAV 3 cut off for 7 s while the flock moves; its twin follows
+    what its edge does (hold, failsafe), so at the heal nothing jumps: no violation, |u| <= u_max."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli.main", "chaos", "run", "partition_heal", "--out",
+                           str(out), "--no-report", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    report = json.loads((out / "report.json").read_text())
+    checks = {c["name"]: c for c in report["chaos"]["checks"]}
+    assert checks["max_u"]["ok"] and checks["max_violations"]["ok"] and checks["max_recovery_s"]["ok"]
+    fleet = report["fleet"]
+    assert fleet["violations"] == [] and max(fleet["max_u_cloud"], fleet["max_u_edge"]) <= fleet["u_max"]
+    record, _ = load_record(out / "flight.npz")
+    cut = slice(int(14.0 / record.dt), int(21.0 / record.dt))  # the twin stayed with the silent UAV
+    assert np.linalg.norm(record.twin_p[cut, 2] - record.edge_p[cut, 2], axis=-1).max() < 0.05
+    assert not processes_mentioning(str(tmp_path))

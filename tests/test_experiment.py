@@ -3,6 +3,8 @@ time and the verdict on synthetic flight records."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -202,9 +204,29 @@ def test_recovery_time_is_heal_to_back_within_bounds() -> None:
     assert v.ok and v.word == "held"
     d = v.as_dict()
     assert d["recovery"] == [{"heal_step": 500, "heal_s": 5.0, "cause": "partition cut", "recovery_s": 0.6}]
-    assert {c["name"]: c["ok"] for c in d["checks"]} == {"min_separation_m": True, "max_deviation_m": True,
+    assert {c["name"]: c["ok"] for c in d["checks"]} == {"min_separation_m": True, "max_u": True,
+                                                         "max_violations": True, "max_deviation_m": True,
                                                          "max_tracking_error": True, "max_recovery_s": True,
                                                          "alive_at_end": True}
+
+
+def test_envelope_and_violation_checks() -> None:
+    fleet = {"u_max": 5.0, "max_u_cloud": 4.0, "max_u_edge": 4.5, "violations": []}
+    assert evaluate(HYP, {"fleet": fleet}, synthetic(), r_s=0.5, plan=PLAN).ok
+    hot = evaluate(HYP, {"fleet": {**fleet, "max_u_edge": 5.2}}, synthetic(), r_s=0.5, plan=PLAN)
+    bad = [c for c in hot.checks if not c.ok]
+    assert [c.name for c in bad] == ["max_u"] and bad[0].value == pytest.approx(5.2) and bad[0].bound == 5.0
+    listed = [{"kind": "separation", "t_s": 3.0, "uavs": [1, 2], "distance_m": 0.4},
+              {"kind": "floor", "t_s": 4.0, "uav": 3, "distance_m": 0.0}]
+    crash = evaluate(HYP, {"fleet": {**fleet, "violations": listed}}, synthetic(), r_s=0.5, plan=PLAN)
+    bad = [c for c in crash.checks if not c.ok]
+    assert [c.name for c in bad] == ["max_violations"] and bad[0].value == 2 and bad[0].detail == "floor, separation"
+    lenient = dataclasses.replace(HYP, max_violations=2, max_u=6.0)
+    assert evaluate(lenient, {"fleet": {**fleet, "max_u_edge": 5.2, "violations": listed}}, synthetic(), r_s=0.5,
+                    plan=PLAN).ok
+    off = dataclasses.replace(HYP, max_violations=None, max_u=None)
+    names = {c.name for c in evaluate(off, {"fleet": fleet}, synthetic(), r_s=0.5, plan=PLAN).checks}
+    assert "max_u" not in names and "max_violations" not in names
 
 
 def test_verdict_fails_on_slow_recovery_steady_state_excursion_and_separation() -> None:

@@ -371,10 +371,14 @@ def chaos_run(
 
 
 def violations_expected(exp: Any) -> bool:
-    """Whether an experiment's hypothesis allows pairs below r_s (a ``min_separation_m`` number
-    below the scenario's r_s, or none at all): then its verdict, not the safety exit, decides."""
+    """Whether an experiment's hypothesis allows safety violations (``max_violations`` above 0 or
+    false, or a ``min_separation_m`` below the scenario's r_s, or none at all): then its verdict,
+    not the safety exit, decides."""
     from common.scenario import resolve
 
+    allowed = exp.hypothesis.max_violations
+    if allowed is None or allowed > 0:
+        return True
     bound = exp.hypothesis.min_separation_m
     if bound is None:
         return True
