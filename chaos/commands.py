@@ -2,7 +2,8 @@
 
 - ``chaos/cmd``          `ChaosCommand`  (``neurotwin chaos inject`` / ``clear``) to every chaos link;
 - ``chaos/ack/<role>``   `ChaosAck`      a chaos link applied (or refused) a command;
-- ``chaos/stats/<role>`` `ChaosStats`    a chaos link's counters (at the stop tick and at close).
+- ``chaos/stats/<role>`` `ChaosStats`    a chaos link's counters, as they go (the newest report of each
+                                         link incarnation counts; `merge_stats` sums them).
 
 A command carries ``from_step``: in lockstep the fault applies to messages of step >= from_step
 (deterministic); -1 means "now" (realtime, or lockstep without replay guarantees). The fault is the
@@ -192,16 +193,6 @@ def decode_stats(payload: bytes) -> ChaosStats:
         raise ProtocolError("must be a list", "commands")
     return ChaosStats(role=m["role"], links=m["links"], faults=m["faults"], commands=tuple(m["commands"]),
                       incarnation=m.get("incarnation", ""), seq=m.get("seq", 0))
-
-
-def newest_reports(reports: list[ChaosStats]) -> list[ChaosStats]:
-    """The newest report (highest ``seq``) of every (role, incarnation), in (role, incarnation) order."""
-    best: dict[tuple[str, str], ChaosStats] = {}
-    for s in reports:
-        k = (s.role, s.incarnation)
-        if k not in best or s.seq >= best[k].seq:
-            best[k] = s
-    return [best[k] for k in sorted(best)]
 
 
 def merge_stats(stats: list[ChaosStats]) -> dict[str, Any]:

@@ -20,7 +20,12 @@ control-link messages the service sends. The service never knows.
   still held and publishes the counters.
 - Realtime: delayed messages are released by a timer thread on the wall clock; no fate notes.
 - Runtime commands (`chaos.commands`): the link applies ``chaos/cmd`` and acknowledges on
-  ``chaos/ack/<role>``; counters go to ``chaos/stats/<role>`` at the stop tick and at close.
+  ``chaos/ack/<role>``.
+- Counters (`chaos.commands.ChaosStats`, cumulative, per link and per fault id) go to
+  ``chaos/stats/<role>`` as they change: in lockstep before the sender's next progress put (the
+  cloud's manifest or record, an edge's flight log, ack or summary), so what the recorder has
+  when it sees that progress a kill cannot take back; in realtime every 0.5 s; and at the stop
+  tick and at close. A resend of a message already decided is counted ``resent``, not again.
 """
 
 from __future__ import annotations
