@@ -375,6 +375,29 @@ def test_realtime_windows_count_from_the_runs_start_not_the_process_start() -> N
         ct.close()
 
 
+def test_counters_go_out_before_the_senders_progress_and_a_resend_is_counted_once() -> None:
+    # a kill right after the cloud's progress put can take nothing the recorder has: the link's
+    # counters (cumulative, numbered) are on the wire before that put
+    bus, ct, wire = setup('[[faults]]\nid = "cut"\nkind = "partition"\nuav = 1')
+    ct.put(P.ref_key(FLEET, 1), ref(1, 0))
+    ct.put(P.ref_key(FLEET, 2), ref(2, 0))
+    progress = H.CloudManifest(tick_seq=0, step0=0, n=1, ref_steps={}).encode()
+    ct.put(H.progress_key(FLEET), progress)
+    assert [x[0] for x in wire.log] == ["fate", "ref", "stats", "other"]
+    first = C.decode_stats(wire.raw[2][1])
+    assert first.seq == 1 and first.incarnation and first.faults == {"cut": {"seen": 1, "dropped": 1}}
+    ct.put(H.progress_key(FLEET), progress)  # nothing new: no report
+    assert [x[0] for x in wire.log].count("stats") == 1
+    ct.put(P.ref_key(FLEET, 2), ref(2, 0))  # the same reference again (a re-sent tick): decided before
+    ct.put(P.ref_key(FLEET, 1), ref(1, 0))  # dropped again, not counted again
+    ct.put(H.progress_key(FLEET), progress)
+    second = C.decode_stats(wire.raw[-2][1])
+    assert second.seq == 2 and second.incarnation == first.incarnation
+    assert second.links["uav/2/ref"] == {"sent": 1, "delivered": 2, "resent": 1}
+    assert second.links["uav/1/ref"] == {"sent": 1, "dropped": 1, "resent": 1}
+    assert second.faults == {"cut": {"seen": 1, "dropped": 1}}
+
+
 def test_close_publishes_stats_and_counts_what_was_still_held() -> None:
     bus, ct, wire = setup('[[faults]]\nkind = "delay"\ndelay = 100')
     run_cloud(ct, 3)
