@@ -72,6 +72,7 @@ TICK_WINDOW = 16  # ticks the clock sends ahead of the slowest edge (at least)
 TICK_BUNDLE = 8  # ticks per message on sim/tick (each service gets one delivery per bundle)
 RESEND_S = 5.0  # a tick not done after this long is sent again (answered from the services' caches);
 # after a router restart the outstanding ticks are re-sent at once (messages in flight were lost)
+MAX_LINK_INCARNATIONS = 4096  # chaos links' counter reports kept (a flood of forged ones must not grow the launcher)
 LEASE_MS = 2000  # Zenoh lease of every session: a frozen (SIGSTOP) process is seen gone after ~2 s
 # Zenoh's async runtimes in every process the launcher starts: one worker thread each instead of
 # two (the layout Zenoh's own latency benchmarks use). Fewer threads to wake on a 2-core host:
@@ -348,7 +349,9 @@ class FleetRecorder:
         if stats is not None:
             with self.cond:  # cumulative reports: the newest of each link incarnation counts
                 old = self.chaos_stats.get((stats.role, stats.incarnation))
-                if old is None or stats.seq >= old.seq:
+                if old is None and len(self.chaos_stats) >= MAX_LINK_INCARNATIONS:
+                    self.stats.reject(protocol.ProtocolError("too many chaos link incarnations", "incarnation"))
+                elif old is None or stats.seq >= old.seq:
                     self.chaos_stats[(stats.role, stats.incarnation)] = stats
                 self.cond.notify_all()
 
