@@ -230,7 +230,9 @@ def soak_markdown(soak: Mapping[str, Any]) -> str:
                    f"{v['verdict']}{cut} |")
     out += ["", "## Memory and file descriptors per process", "",
             "Resident memory (VmRSS) and open file descriptors of every process, at its first and last "
-            "sample; a restarted process is a new row.", "",
+            "sample; a restarted process is a new row. An edge's flight log is preallocated for the whole run "
+            "and its pages are touched as the UAV flies (~85 bytes a step: 10 MB in 20 min at dt = 0.01), and "
+            "its spike raster grows with the spikes: an edge grows with the time it flew by design.", "",
             "| process | pid | from s | to s | RSS start MB | RSS end MB | growth MB | fds start | fds end |",
             "|---|---|---|---|---|---|---|---|---|"]
     for m in soak["memory"]:

@@ -24,9 +24,18 @@ from deploy.launcher.sim import SimResult
 __all__ = ["proc_sample", "run_soak"]
 
 
+SETTLE_S = 2.0  # a process younger than this is not sampled (a fresh fork is not yet what it will be)
+
+
 def proc_sample(name: str, pid: int, t_s: float) -> dict[str, Any] | None:
-    """``{t_s, name, pid, rss_kb, fds}`` of a live process from /proc (None: it is gone)."""
+    """``{t_s, name, pid, rss_kb, fds}`` of a live process from /proc (None: it is gone, or
+    started less than `SETTLE_S` ago)."""
     try:
+        with open(f"/proc/{pid}/stat") as f:
+            started = int(f.read().rsplit(")", 1)[1].split()[19]) / os.sysconf("SC_CLK_TCK")
+        with open("/proc/uptime") as f:
+            if float(f.read().split()[0]) - started < SETTLE_S:
+                return None
         with open(f"/proc/{pid}/status") as f:
             rss = next((int(line.split()[1]) for line in f if line.startswith("VmRSS:")), None)
         fds = len(os.listdir(f"/proc/{pid}/fd"))
