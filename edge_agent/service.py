@@ -461,6 +461,10 @@ class EdgeService(ServiceShell):
             return True  # the clock does not count us in yet (we just came up): not our tick
         if self._last_tick < 0 and tick.step0 > 0:
             self._log_from = tick.step0  # joined mid-run: log from here
+        elif self._last_tick >= 0 and tick.step0 > self._step:
+            # steps went by without us (we were paused, not counted in): the log leaves them out
+            self.flush_log(min(self._step, self.scenario.steps))
+            self._log_from = tick.step0
         self._last_tick = tick.seq
         with self._cond:
             if not self._cloud_gone:  # the clock's count for the cloud we see (we may have joined after a restart)

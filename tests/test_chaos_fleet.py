@@ -63,6 +63,16 @@ EXPERIMENTS = {
         action = "restart"
         target = "edge:3"
     """,
+    "edge_pause": """
+        [[method.processes]]
+        at = 3.0
+        action = "pause"
+        target = "edge:3"
+        [[method.processes]]
+        at = 4.0
+        action = "resume"
+        target = "edge:3"
+    """,
 }
 
 
@@ -89,6 +99,11 @@ def test_fleet_survives_and_recovers(name, tmp_path):
     assert chaos["recovery"] and all(h["recovery_s"] is not None and h["recovery_s"] <= 3.0 for h in chaos["recovery"])
     assert all(chaos["checks"][i]["ok"] for i in range(len(chaos["checks"])))
     assert not processes_mentioning(str(tmp_path))
+    if name == "edge_pause":  # the frozen edge logged nothing while paused (not a UAV on the floor), then flew on
+        record, _ = load_record(tmp_path / "run" / "flight.npz")
+        down = record.mode[:, 2] == MODE_CODES["down"]
+        assert down[300:399].all() and not down[:300].any() and not down[400:].any()  # 399: its state after is 400s
+        assert not np.delete(record.mode == MODE_CODES["down"], 2, axis=1).any()
     if name == "partition":  # the edges' logged modes: UAV 3 held position while cut off (3-5 s), no other did
         record, _ = load_record(tmp_path / "run" / "flight.npz")
         held = record.mode == MODE_CODES["hold"]
