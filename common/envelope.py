@@ -10,7 +10,7 @@ output, the failsafe brake, a forged payload) into one the plant can fly:
    is non-expansive, so this never raises |u| while |v| <= v_max; a UAV already too fast (a
    re-anchored state) brakes at u_max at most (step 1 is applied again).
 
-`ground` is the floor's contact: a step that would end below the floor ends on it with no
+`ground` is the floor's contact: a step that would end below or on the floor ends on it with no
 downward velocity. Both functions come in a one-UAV form on Python floats (the edge's hot path)
 and a fleet form on (n, 3) arrays (the twin) with the same IEEE operations in the same order, so
 a UAV gets the same bits either way.
@@ -85,9 +85,12 @@ def limit(u: np.ndarray, v: np.ndarray, dt: float, env: Envelope) -> np.ndarray:
 
 
 def ground(p: np.ndarray, v: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
-    """Floor contact after a step: a UAV below ``floor`` is put on it with v_z >= 0 (new arrays
-    only where something changed). Works on (3,) and (n, 3)."""
-    below = p[..., 2] < floor
+    """Floor contact after a step: a UAV below ``floor`` is put on it, and one on it moves with
+    v_z >= 0 (new arrays only where something changed). Works on (3,) and (n, 3)."""
+    below = p[..., 2] <= floor
+    if not np.any(below):
+        return p, v
+    below = below & ((p[..., 2] < floor) | (v[..., 2] < 0.0))  # on the floor: only a downward v_z changes
     if not np.any(below):
         return p, v
     p, v = p.copy(), v.copy()
@@ -101,7 +104,7 @@ def fly_one(p: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float, env: Envelop
     """One UAV's step inside the envelope: (p, v after the step, the acceleration flown)."""
     flown = limit_one(u, v, dt, env)
     p, v = integrate(p, v, flown, dt)
-    if p[2] < env.floor:
+    if p[2] <= env.floor:
         p, v = ground(p, v, env.floor)
     return p, v, flown
 
