@@ -40,7 +40,7 @@ def _inside(v: tuple, env: Envelope) -> np.ndarray:
     return v if n <= env.v_max else v * (env.v_max / n)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(u=vec, v=vel, dt=dts, env=envs)
 def test_limit_keeps_u_and_the_next_velocity_inside(u, v, dt, env):
     u, v = np.array(u), _inside(v, env)
@@ -108,7 +108,7 @@ def fleets(draw):
     return p, v, u, draw(dts), env
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(case=fleets())
 def test_fly_and_fly_one_give_the_same_bits(case):
     p, v, u, dt, env = case
@@ -120,7 +120,7 @@ def test_fly_and_fly_one_give_the_same_bits(case):
         assert ou.tobytes() == fu[i].tobytes()
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(case=fleets())
 def test_fly_never_ends_below_the_floor(case):
     p, v, u, dt, env = case

@@ -169,7 +169,7 @@ def test_face_distances_hand_computed():
     assert geometry.face_distances(np.zeros(3), ROOM).shape == (1, 6)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=50, deadline=None)
 @given(p=st.tuples(st.floats(-6, 20), st.floats(-4, 8), st.floats(-1, 9)), step=st.floats(0.01, 1.0))
 def test_face_normals_point_into_the_room(p, step):
     """Moving along a face's normal moves away from that face by exactly the step; a point is

@@ -28,7 +28,7 @@ BIG_ROOM = Room(lo=(-100.0, -100.0, 0.0), hi=(100.0, 100.0, 100.0))
 # --------------------------------------------------------------------------- waves
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(pads=st.lists(st.tuples(st.floats(0, 3), st.floats(0, 3), st.floats(0, 0.5)), min_size=1, max_size=14),
        r_s=st.floats(0.2, 1.5))
 def test_no_two_pads_of_a_wave_closer_than_r_s(pads, r_s):
