@@ -598,15 +598,37 @@ def control_terms(
 
 
 def prioritised(u_pairs: np.ndarray, u_surf: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
-    """The three terms inside u_max, in order of priority: eq. 8-9 between UAVs first (their
-    spring's zero gap, r_s, is the violation; a surface's is r_s short of it), then the surfaces,
-    then the formation (nested `saturate_with_priority`; plain eq. 10 wherever the sum fits)."""
-    if u_max <= 0:
-        return u_pairs + u_surf + u_form
+    """The three terms inside u_max with the safety terms first (plain eq. 10 wherever the sum
+    fits, and with no limit).
+
+    Elsewhere each safety term is saturated on its own, P = sat(u_pairs) (eq. 8-9 between UAVs)
+    and S = sat(u_surf) (obstacles, walls, floor, ceiling), and they act together, s = sat(P + S):
+    a UAV squeezed between a neighbour and a wall is held between them instead of being pushed
+    into either. The formation gets only the budget neither uses, u_max - min(u_max, |P| + |S|),
+    without its part that pulls against s (`saturate_with_priority`): a UAV whose safety terms
+    are both at the limit is not steered by the formation at all.
+    """
     total = u_pairs + u_surf + u_form
-    if not _ANY(_sqnorm(total) > u_max * u_max, axis=None):
+    if u_max <= 0:
         return total
-    return saturate_with_priority(u_pairs, saturate_with_priority(u_surf, u_form, u_max), u_max)
+    over = _sqnorm(total) > u_max * u_max
+    if not _ANY(over, axis=None):
+        return total
+    P = saturate(u_pairs[over], u_max)
+    S = saturate(u_surf[over], u_max)
+    used = np.minimum(np.sqrt(_sqnorm(P)) + np.sqrt(_sqnorm(S)), u_max)
+    out = total.copy()
+    out[over] = _add_within(saturate(P + S, u_max), u_form[over], u_max - used)
+    return saturate(out, u_max)  # rounding: never a hair above u_max
+
+
+def _add_within(s: np.ndarray, f: np.ndarray, budget: np.ndarray) -> np.ndarray:
+    """s + alpha f', f' = f without its part against s, alpha = min(1, budget / |f'|)."""
+    s2 = _sqnorm(s)
+    against = np.minimum(_dot_rows(s, f), 0.0)
+    f = f - (against / np.maximum(s2, _EPS))[:, None] * s
+    alpha = np.minimum(1.0, budget / np.maximum(np.sqrt(_sqnorm(f)), _EPS))
+    return s + alpha[:, None] * f
 
 
 def control_law(

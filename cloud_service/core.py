@@ -96,7 +96,7 @@ class CloudCore:
             if climbing.any():
                 goal = np.broadcast_to(self.takeoff.goal(targets[:, 2]), (sc.n_uavs,))
                 u[climbing] = climb_reference(self.twin.p[climbing], self.twin.v[climbing], goal[climbing],
-                                              sc.control)
+                                              sc.control, sc.dt)
         send = self.schedule.select(step, u, self.active)
         flown = self.edges.apply(step, u, self.twin.v)
         if not self._all_active and flown is not u:

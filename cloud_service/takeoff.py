@@ -6,10 +6,10 @@ eq. 9 would push every such pair apart at the same moment (before saturation, re
 thousands of m/s^2). Instead the pads are split into *waves* in which no two pads are closer
 than r_s (greedy colouring of the "closer than r_s" graph, UAVs in id order: wave 0 gets every UAV
 it can, then wave 1, ...). Wave 0 flies at once; wave w + 1 is released when every UAV already
-flying is at least r_s from every pad still occupied, so a released UAV always starts clear of the
-flying ones. A UAV not yet released is held on its pad (u = 0); the others avoid it like any
-neighbour. ``WAVE_TIMEOUT_S`` bounds a wave's wait (a target right above a pad would otherwise
-hold the rest back forever).
+flying is at least r_s from the climb column of every pad still occupied (the segment a released
+UAV climbs, below), so a released UAV climbs clear of the flying ones. A UAV not yet released is
+held on its pad (u = 0); the others avoid it like any neighbour. ``WAVE_TIMEOUT_S`` bounds a
+wave's wait (a target right above a pad would otherwise hold the rest back forever).
 
 A released UAV first *climbs*: straight up from its pad (horizontal velocity damped, eq. 7's
 climb at half v_max, inside u_max) until it is `climb_height` above the floor, where the floor's
@@ -31,6 +31,8 @@ import math
 import numpy as np
 
 from common.scenario import Control, surface_range
+
+_EPS = 1e-12
 
 #: Longest wait (s) for the previous waves to clear the pads before the next wave goes anyway.
 WAVE_TIMEOUT_S = 4.0
@@ -62,22 +64,30 @@ def climb_height(control: Control) -> float:
     return control.r_s + math.sqrt(control.kc1 / (0.5 * control.u_max + control.kc1 / (r_o - control.r_s) ** 2))
 
 
-def climb_reference(p: np.ndarray, v: np.ndarray, goal_z: np.ndarray, control: Control) -> np.ndarray:
+def climb_reference(p: np.ndarray, v: np.ndarray, goal_z: np.ndarray, control: Control,
+                    dt: float | None = None) -> np.ndarray:
     """The climb's acceleration (m, 3) for UAVs at ``p``, ``v`` (m, 3) toward the heights
     ``goal_z`` (m,): horizontal velocity damped (-Kv v_xy); vertically a speed profile
-    v_z* = min(v_max / 2, sqrt(u_max (goal - z))) (up at half speed, braking at u_max / 2 so it
-    arrives at rest), tracked with gain Kv_z; |u| <= u_max."""
+    v_z* = min(v_max / 2, sqrt(u_max (goal - z))) (up at half speed, braking at u_max / 2 near the
+    goal), tracked with gain Kv_z plus the profile's own deceleration as feed-forward, so the UAV
+    arrives nearly at rest; |u| <= u_max."""
     kv = np.asarray(control.kv)
     rest = np.maximum(goal_z - p[:, 2], 0.0)
-    v_up = np.minimum(0.5 * control.v_max, np.sqrt(control.u_max * rest)) if control.u_max > 0 else rest
     u = np.empty_like(p)
     u[:, 0] = -kv[0] * v[:, 0]
     u[:, 1] = -kv[1] * v[:, 1]
-    u[:, 2] = kv[2] * (v_up - v[:, 2])
     if control.u_max > 0:
+        v_up = np.minimum(0.5 * control.v_max, np.sqrt(control.u_max * rest))
+        braking = v_up < 0.5 * control.v_max
+        on = np.clip(v[:, 2] / np.maximum(v_up, _EPS), 0.0, 1.0)  # how far along the profile it flies
+        u[:, 2] = kv[2] * (v_up - v[:, 2]) - np.where(braking, 0.5 * control.u_max * on, 0.0)
+        if dt is not None:
+            u[:, 2] = np.maximum(u[:, 2], -np.maximum(v[:, 2], 0.0) / dt)
         norm = np.linalg.norm(u, axis=1)
         over = norm > control.u_max
         u[over] *= (control.u_max / norm[over])[:, None]
+    else:
+        u[:, 2] = kv[2] * (rest - v[:, 2])
     return u
 
 
@@ -103,6 +113,17 @@ class TakeoffPlan:
     @property
     def done(self) -> bool:
         return self.current >= self.n_waves - 1 and not self._to_climb.any()
+
+    def _column_gaps(self, flying: np.ndarray, pads: np.ndarray) -> np.ndarray:
+        """(f, w) distances from flying UAVs to the climb columns of waiting pads: the vertical
+        segments from each pad up to `climb_height` above the floor (the pad itself when it is
+        higher), where a released UAV will climb without looking around."""
+        horizontal = np.linalg.norm(flying[:, None, :2] - pads[None, :, :2], axis=-1)
+        bottom = pads[None, :, 2]
+        top = np.maximum(bottom, self.floor + self.climb_height)
+        z = flying[:, None, 2]
+        dz = np.maximum(np.maximum(bottom - z, z - top), 0.0)
+        return np.hypot(horizontal, dz)
 
     def goal(self, target_z: np.ndarray | None) -> np.ndarray | float:
         """The height (m, absolute) each climb ends at: `climb_height` above the floor, or the
@@ -132,9 +153,7 @@ class TakeoffPlan:
             self._to_climb = self._to_climb & ~(self.released & (height >= self.goal(target_z) - self.floor - 1e-3))
         if self.current < self.n_waves - 1:
             self._since += 1
-            waiting = ~self.released
-            flying = np.flatnonzero(self.released)
-            gap = np.linalg.norm(positions[flying][:, None, :] - self.pads[waiting][None, :, :], axis=-1)
+            gap = self._column_gaps(positions[self.released], self.pads[~self.released])
             if gap.size == 0 or gap.min() >= self.r_s or self._since >= self._timeout_steps:
                 self.current += 1
                 self.released = self.wave <= self.current

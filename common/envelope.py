@@ -46,8 +46,24 @@ def _scale(x: float, y: float, z: float, limit: float) -> tuple[float, float, fl
     norm = math.sqrt((x * x + y * y) + z * z)
     if norm <= limit:
         return x, y, z
+    if not math.isfinite(norm):  # a huge or non-finite command: the limit along its direction, or nothing
+        x, y, z = _finite_direction(x, y, z)
+        norm = math.sqrt((x * x + y * y) + z * z)
+        if norm == 0.0:
+            return 0.0, 0.0, 0.0
     f = limit / max(norm, _EPS)
     return x * f, y * f, z * f
+
+
+def _finite_direction(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """A finite vector along (x, y, z): infinite components as +-1 and the rest 0; else the
+    vector scaled down by its largest component; NaN anywhere: 0."""
+    if math.isnan(x) or math.isnan(y) or math.isnan(z):
+        return 0.0, 0.0, 0.0
+    if math.isinf(x) or math.isinf(y) or math.isinf(z):
+        return tuple(math.copysign(1.0, c) if math.isinf(c) else 0.0 for c in (x, y, z))  # type: ignore[return-value]
+    m = max(abs(x), abs(y), abs(z))
+    return x / m, y / m, z / m
 
 
 def limit_one(u: np.ndarray, v: np.ndarray, dt: float, env: Envelope) -> np.ndarray:
@@ -62,12 +78,16 @@ def limit_one(u: np.ndarray, v: np.ndarray, dt: float, env: Envelope) -> np.ndar
 
 
 def _scale_rows(x: np.ndarray, limit: float) -> np.ndarray:
-    norm = np.sqrt((x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) + x[:, 2] * x[:, 2])
-    over = norm > limit
+    with np.errstate(over="ignore", invalid="ignore"):
+        norm = np.sqrt((x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) + x[:, 2] * x[:, 2])
+    over = ~(norm <= limit)  # NaN norms too
     if not over.any():
         return x
     out = x.copy()
     out[over] = x[over] * (limit / np.maximum(norm[over], _EPS))[:, None]
+    bad = over & ~np.isfinite(norm)
+    for i in np.flatnonzero(bad):  # as `_scale` does (rare: a huge or non-finite command)
+        out[i] = _scale(*x[i].tolist(), limit)
     return out
 
 

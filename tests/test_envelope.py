@@ -14,7 +14,6 @@ from common.envelope import Envelope, fly, fly_one, ground, limit, limit_one
 from common.scenario import load_builtin
 
 ENV = Envelope(u_max=5.0, v_max=2.0, floor=0.0)
-# |u| above ~1e154 overflows its square (numpy warns); such a command is flown as 0 (see the xfail below)
 pytestmark = pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
 TOL = 1e-12  # relative rounding allowed on a limit
 
@@ -81,16 +80,11 @@ def test_hand_computed_limits():
         np.testing.assert_allclose(limit_one(np.array(u), np.array([3.0, 0.0, 0.0]), dt, ENV), [-5.0, 0.0, 0.0])
 
 
-@pytest.mark.xfail(strict=True, reason="|u| above ~1.3e154 overflows u.u to inf in _scale, so u_max / inf = 0 "
-                                       "and the command is flown as 0, not as u_max along its direction")
 def test_a_huge_command_keeps_its_direction():
     flown = limit_one(np.array([1e200, 0.0, 0.0]), np.zeros(3), 0.01, ENV)
     np.testing.assert_allclose(flown, [ENV.u_max, 0.0, 0.0])
 
 
-@pytest.mark.xfail(strict=True, reason="a non-finite command comes out NaN: _scale multiplies inf by "
-                                       "u_max / inf = 0 (limit_one([inf, 0, 0]) = [nan, 0, 0]); the edge's "
-                                       "decoder and SNN reject such payloads before the plant, the envelope does not")
 def test_a_non_finite_command_is_flown_finite():
     for u in ([math.inf, 0.0, 0.0], [math.nan, 1.0, 0.0]):
         flown = limit_one(np.array(u), np.zeros(3), 0.01, ENV)

@@ -113,16 +113,20 @@ def test_climbs_end_at_their_goal():
     assert plan.goal(None) == 1.0
     np.testing.assert_array_equal(plan.goal(np.array([2.0, 0.6, 2.0])), [1.0, 0.6, 1.0])
     pos = pads.copy()
-    pos[0, 2] = 0.5  # 0.71 m from pad 2
+    pos[0, 2] = 0.5  # climbing, 0.5 m from pad 2's climb column (x = 0.5, z 0 .. 1)
     plan.update(pos)
     np.testing.assert_array_equal(plan.climbing, [True, False, False])
-    pos[0, 2] = 0.998  # clear of pad 2 (1.12 m): UAV 2 goes and climbs
+    pos[0, 2] = 0.9991  # within 1 mm of its goal: the full law takes over; still beside pad 2's column
     plan.update(pos)
-    np.testing.assert_array_equal(plan.climbing, [True, True, False])
-    assert not plan.done
-    pos[0, 2] = 0.9991  # within 1 mm of its goal: the full law takes over
+    np.testing.assert_array_equal(plan.climbing, [False, False, False])
+    assert not plan.released[1] and not plan.done
+    pos[0, 0] = -0.4  # 0.9 m from the column: still too close
+    plan.update(pos)
+    assert not plan.released[1]
+    pos[0, 0], pos[0, 2] = 0.2, 2.05  # above the column's top by 1.05 m: clear, UAV 2 goes and climbs
     plan.update(pos)
     np.testing.assert_array_equal(plan.climbing, [False, True, False])
+    assert not plan.done
     pos[1, 2] = 0.6
     plan.update(pos, target_z=np.array([2.0, 0.6, 2.0]))  # a target below the climb height ends it there
     assert not plan.climbing.any() and plan.done
@@ -178,7 +182,7 @@ def _climb(scenario, p0, v0, steps=1500):
     p, v = np.array([p0], dtype=float), np.array([v0], dtype=float)
     ps, vs = [p[0]], [v[0]]
     for _ in range(steps):
-        p, v, _ = fly(p, v, climb_reference(p, v, goal, scenario.control), scenario.dt, env)
+        p, v, _ = fly(p, v, climb_reference(p, v, goal, scenario.control, scenario.dt), scenario.dt, env)
         ps.append(p[0])
         vs.append(v[0])
     return np.array(ps), np.array(vs), goal[0]
@@ -200,15 +204,13 @@ def test_a_climb_damps_horizontal_motion():
     assert np.all(np.diff(speed) <= 1e-12) and speed[-1] < 0.01 * speed[0]
 
 
-@pytest.mark.xfail(strict=True, reason="climb_reference says the climb brakes at u_max / 2 'so it arrives at rest', "
-                                       "but the first-order tracker (gain kv_z) lags its sqrt profile: from rest on "
-                                       "the floor it reaches goal - 1 mm at 0.80 m/s (deploy15, cruise 1.0 m/s) and "
-                                       "0.82 m/s (flock6) and overshoots the climb height by 0.22 m and 0.40 m")
 @pytest.mark.parametrize("scenario", [DEPLOY, FLOCK], ids=["deploy15", "flock6"])
 def test_a_climb_arrives_at_rest(scenario):
     ps, vs, goal = _climb(scenario, [1.0, 2.0, scenario.room.floor], [0.0, 0.0, 0.0])
     k = int(np.argmax(ps[:, 2] >= goal - 1e-3))  # where TakeoffPlan hands it to the full law
-    assert vs[k, 2] <= 0.1 * 0.5 * scenario.control.v_max
+    # 1 mm short of the goal the braking profile itself is at sqrt(u_max * 1 mm): at most twice that
+    assert vs[k, 2] <= 2.0 * np.sqrt(scenario.control.u_max * 1e-3)
+    assert ps[:, 2].max() - goal <= 0.01 * goal  # no overshoot worth the name
 
 
 # --------------------------------------------------------------------------- closed loop
@@ -229,7 +231,7 @@ LAYOUTS = {
 def _closed_loop(layout: str):
     pads = LAYOUTS[layout]
     sc = dataclasses.replace(DEPLOY, n_uavs=len(pads), start=sm.Start(kind="explicit", positions=pads),
-                             duration_s=6.0, lloyd=dataclasses.replace(DEPLOY.lloyd, samples=500, iterations=30))
+                             duration_s=10.0, lloyd=dataclasses.replace(DEPLOY.lloyd, samples=500, iterations=30))
     sc = sm.from_dict(sm.to_dict(sc), source=layout)  # validated like a scenario file
     core = CloudCore(sc)
     ps, us, held = [core.twin.p.copy()], [], []
@@ -262,14 +264,7 @@ def test_take_off_from_close_pads(layout):
     assert not [e for e in report["violations"] if e["kind"] == "floor"]
 
 
-_EXITS = pytest.mark.xfail(strict=True, reason=(
-    "the UAV that climbed first is pushed out of the room: when the next wave climbs beside it (< r_s "
-    "horizontally) eq. 8-9 between them saturates and, ranked above the surfaces (control.prioritised), "
-    "leaves the wall/ceiling term no budget; 'wall_inside_r_s': UAV 1 0.16 m through wall x- at t = 3.07 s; "
-    "'cluster': UAV 1 0.15 m through the 4.5 m ceiling at t = 3.92 s"))
-
-
-@pytest.mark.parametrize("layout", [pytest.param(k, marks=_EXITS) if k != "walls_at_r_s" else k for k in LAYOUTS])
+@pytest.mark.parametrize("layout", LAYOUTS)
 def test_take_off_from_close_pads_stays_in_the_room(layout):
     sc, _, ps, _, _ = _closed_loop(layout)
     report = safety_events(sc, ps, sc.dt, min_separation_series(ps))
