@@ -10,7 +10,7 @@ output, the failsafe brake, a forged payload) into one the plant can fly:
    is non-expansive, so this never raises |u| while |v| <= v_max; a UAV already too fast (a
    re-anchored state) brakes at u_max at most (step 1 is applied again).
 
-`ground` is the floor's contact: a step that would end below the floor ends on it with no
+`ground` is the floor's contact: a step that would end below or on the floor ends on it with no
 downward velocity. Both functions come in a one-UAV form on Python floats (the edge's hot path)
 and a fleet form on (n, 3) arrays (the twin) with the same IEEE operations in the same order, so
 a UAV gets the same bits either way.
@@ -46,8 +46,24 @@ def _scale(x: float, y: float, z: float, limit: float) -> tuple[float, float, fl
     norm = math.sqrt((x * x + y * y) + z * z)
     if norm <= limit:
         return x, y, z
+    if not math.isfinite(norm):  # a huge or non-finite command: the limit along its direction, or nothing
+        x, y, z = _finite_direction(x, y, z)
+        norm = math.sqrt((x * x + y * y) + z * z)
+        if norm == 0.0:
+            return 0.0, 0.0, 0.0
     f = limit / max(norm, _EPS)
     return x * f, y * f, z * f
+
+
+def _finite_direction(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """A finite vector along (x, y, z): infinite components as +-1 and the rest 0; else the
+    vector scaled down by its largest component; NaN anywhere: 0."""
+    if math.isnan(x) or math.isnan(y) or math.isnan(z):
+        return 0.0, 0.0, 0.0
+    if math.isinf(x) or math.isinf(y) or math.isinf(z):
+        return tuple(math.copysign(1.0, c) if math.isinf(c) else 0.0 for c in (x, y, z))  # type: ignore[return-value]
+    m = max(abs(x), abs(y), abs(z))
+    return x / m, y / m, z / m
 
 
 def limit_one(u: np.ndarray, v: np.ndarray, dt: float, env: Envelope) -> np.ndarray:
@@ -62,12 +78,16 @@ def limit_one(u: np.ndarray, v: np.ndarray, dt: float, env: Envelope) -> np.ndar
 
 
 def _scale_rows(x: np.ndarray, limit: float) -> np.ndarray:
-    norm = np.sqrt((x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) + x[:, 2] * x[:, 2])
-    over = norm > limit
+    with np.errstate(over="ignore", invalid="ignore"):
+        norm = np.sqrt((x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) + x[:, 2] * x[:, 2])
+    over = ~(norm <= limit)  # NaN norms too
     if not over.any():
         return x
     out = x.copy()
     out[over] = x[over] * (limit / np.maximum(norm[over], _EPS))[:, None]
+    bad = over & ~np.isfinite(norm)
+    for i in np.flatnonzero(bad):  # as `_scale` does (rare: a huge or non-finite command)
+        out[i] = _scale(*x[i].tolist(), limit)
     return out
 
 
@@ -85,9 +105,12 @@ def limit(u: np.ndarray, v: np.ndarray, dt: float, env: Envelope) -> np.ndarray:
 
 
 def ground(p: np.ndarray, v: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
-    """Floor contact after a step: a UAV below ``floor`` is put on it with v_z >= 0 (new arrays
-    only where something changed). Works on (3,) and (n, 3)."""
-    below = p[..., 2] < floor
+    """Floor contact after a step: a UAV below ``floor`` is put on it, and one on it moves with
+    v_z >= 0 (new arrays only where something changed). Works on (3,) and (n, 3)."""
+    below = p[..., 2] <= floor
+    if not np.any(below):
+        return p, v
+    below = below & ((p[..., 2] < floor) | (v[..., 2] < 0.0))  # on the floor: only a downward v_z changes
     if not np.any(below):
         return p, v
     p, v = p.copy(), v.copy()
@@ -101,7 +124,7 @@ def fly_one(p: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float, env: Envelop
     """One UAV's step inside the envelope: (p, v after the step, the acceleration flown)."""
     flown = limit_one(u, v, dt, env)
     p, v = integrate(p, v, flown, dt)
-    if p[2] < env.floor:
+    if p[2] <= env.floor:
         p, v = ground(p, v, env.floor)
     return p, v, flown
 
