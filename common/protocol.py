@@ -749,7 +749,7 @@ class Tick(_Message):
             "active": list(self.active),
             "cloud_up": self.cloud_up,
             "cloud_epoch": self.cloud_epoch,
-            "hold": self.hold,
+            **({"hold": True} if self.hold else {}),  # only on the rare tick that holds: others stay as they were
         }
 
     def encode(self) -> bytes:
