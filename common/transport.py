@@ -27,6 +27,7 @@ import atexit
 import json
 import logging
 import queue
+import re
 import socket
 import threading
 import weakref
@@ -34,6 +35,8 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+from common.endpoints import ConnectError as ConnectError  # re-exported: what a failed open raises
+from common.endpoints import check_endpoints, config_endpoints, connect_failure, load_config, zenoh_error_text
 from common.protocol import key_intersects
 
 log = logging.getLogger(__name__)
@@ -183,15 +186,16 @@ def _security(config: Any, *, user: str | None, password: str | None, credential
         _insert(config, "access_control", dict(access_control))
 
 
-def _base_config(config_file: str | None) -> Any:
-    """A `zenoh.Config` from ``config_file`` (json5) or Zenoh's defaults, with shared memory off
-    unless the file says otherwise (`SHARED_MEMORY`)."""
+def _base_config(config_file: str | None, section: str = "connect") -> Any:
+    """A `zenoh.Config` from ``config_file`` (json5, checked by `common.endpoints.load_config`: its
+    ``section`` endpoints, the files it names) or Zenoh's defaults, with shared memory off unless the
+    file says otherwise (`SHARED_MEMORY`)."""
     import zenoh
 
     if not config_file:
         config = zenoh.Config()
     else:
-        config = zenoh.Config.from_file(str(config_file))
+        config = load_config(config_file, section=section)
         if "shared_memory" in Path(config_file).read_text(encoding="utf-8"):
             return config  # the file decides
     _insert(config, "transport/shared_memory/enabled", SHARED_MEMORY)
@@ -226,7 +230,7 @@ def zenoh_client_config(
     long a frozen process keeps its liveliness tokens (Zenoh default 10 s). Multicast scouting
     is off, so nothing but the given endpoints is touched. ``extra`` maps config paths to values.
     """
-    endpoints = list(connect)
+    endpoints = check_endpoints(connect)
     if not endpoints and not config_file:
         raise ValueError("zenoh_client_config: need at least one router endpoint to connect to")
     config = _base_config(config_file)
@@ -291,14 +295,14 @@ def zenoh_router_config(
     ``mtls=True`` demands a client certificate signed by ``tls_root_ca``; ``access_control`` is
     Zenoh's ACL section (`deploy.tools.certs.access_control`).
     """
-    listen = list(listen)
+    listen = check_endpoints(listen, listen=True)
     if not listen and not config_file:
         raise ValueError("zenoh_router_config: need at least one listen endpoint")
-    config = _base_config(config_file)
+    config = _base_config(config_file, section="listen")
     _insert(config, "mode", "router")
     if listen:
         _insert(config, "listen/endpoints", listen)
-    connect = list(connect)
+    connect = check_endpoints(connect)
     if connect:
         _insert(config, "connect/endpoints", connect)
         _insert(config, "connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
@@ -313,10 +317,20 @@ def zenoh_router_config(
 
 
 def open_router(listen: Iterable[str], **kwargs: Any) -> Any:
-    """Open an embedded Zenoh router session (see `zenoh_router_config`); the caller closes it."""
+    """Open an embedded Zenoh router session (see `zenoh_router_config`), listening once it returns;
+    the caller closes it. `ConnectError` (one line) when it cannot listen (a port taken, an address
+    not on this host)."""
     import zenoh
 
-    return zenoh.open(zenoh_router_config(listen, **kwargs))
+    config = zenoh_router_config(listen, **kwargs)
+    try:
+        return zenoh.open(config)
+    except Exception as exc:  # zenoh.ZError
+        where = ", ".join(config_endpoints(config, "listen")) or "its endpoints"
+        text = zenoh_error_text(exc)
+        os_error = re.search(r"([^:\[\]]+\(os error \d+\))", text)  # "Address already in use (os error 98)"
+        raise ConnectError(f"the router cannot listen on {where}: "
+                           f"{os_error.group(1).strip() if os_error else text}") from None
 
 
 # --------------------------------------------------------------------------- ZenohTransport
@@ -377,6 +391,15 @@ class _ZHandle:
         return f"<{self.what}{' (undeclared)' if self._entity is None else ''}>"
 
 
+def _open_failure(config: Any, exc: BaseException) -> ConnectError:
+    try:
+        timeout_ms = json.loads(config.get_json("connect/timeout_ms") or "-1")
+    except Exception:
+        timeout_ms = -1
+    timeout_s = timeout_ms / 1000 if isinstance(timeout_ms, int | float) and timeout_ms >= 0 else None
+    return connect_failure(exc, config_endpoints(config), timeout_s)
+
+
 class ZenohTransport:
     """`Transport` over one Zenoh session (``ZenohTransport(zenoh_client_config([...]))``).
 
@@ -396,7 +419,10 @@ class ZenohTransport:
         self._publishers: dict[str, Any] = {}
         self._handles: set[_ZHandle] = set()
         self._closed = False
-        self._session = zenoh.open(config)
+        try:
+            self._session = zenoh.open(config)
+        except Exception as exc:  # zenoh.ZError: nothing answered in time, credentials refused
+            raise _open_failure(config, exc) from None
         _OPEN.add(self)
         _hook_shutdown()
 

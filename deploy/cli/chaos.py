@@ -25,7 +25,17 @@ import typer
 from rich.table import Table
 
 from chaos.faults import ChaosError
-from deploy.cli.options import console, err_console, fail
+from deploy.cli.options import (
+    CONNECT_TIMEOUT_S,
+    ConnectTimeout,
+    ZenohConfig,
+    check_connect,
+    console,
+    err_console,
+    fail,
+    path_text,
+    zenoh_failures,
+)
 
 chaos_app = typer.Typer(help="Chaos: inject faults into a running fleet, run experiments, build the resilience matrix.",
                         no_args_is_help=True)
@@ -91,19 +101,21 @@ def _last_tick_end(transport: Any, fleet: str, wait_s: float) -> int | None:
 
 
 def _send_command(cmd_builder: Any, connect: str, fleet: str, at_step: int | None, ahead: int, timeout: float,
-                  now: bool) -> None:
+                  now: bool, zenoh_config: Path | None = None, connect_timeout: float = CONNECT_TIMEOUT_S) -> None:
     from chaos import commands as C
     from common.protocol import ProtocolError, validate_fleet
-    from common.transport import ZenohTransport
+    from common.transport import ZenohTransport, zenoh_client_config
 
     try:
         validate_fleet(fleet)
     except ProtocolError as exc:
         fail(str(exc))
-    try:
-        transport = ZenohTransport.connect([connect], connect_timeout_ms=3000)
-    except Exception as exc:  # zenoh raises its own error types
-        fail(f"cannot connect to {connect}: {exc}", code=1)
+    check_connect(connect)
+    # a --zenoh-config (the launcher role of a kit) names its own router unless --connect differs from the default
+    endpoints = [] if zenoh_config is not None and connect == "tcp/127.0.0.1:7447" else [connect]
+    with zenoh_failures(f"cannot connect to {connect}: " if endpoints else ""):
+        transport = ZenohTransport(zenoh_client_config(endpoints, config_file=path_text(zenoh_config),
+                                                       connect_timeout_ms=int(connect_timeout * 1000)))
     acks: list[C.ChaosAck] = []
     try:
         sub = transport.subscribe(C.ack_key(fleet), lambda k, p: _collect(acks, p))
@@ -179,6 +191,8 @@ def chaos_inject(
     connect: Connect = "tcp/127.0.0.1:7447",
     fleet: Fleet = "default",
     timeout: Timeout = 2.0,
+    zenoh_config: ZenohConfig = None,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT_S,
 ) -> None:
     """Inject one fault into a running fleet's chaos links; prints every link's acknowledgement."""
     from chaos import commands as C
@@ -204,7 +218,7 @@ def chaos_inject(
         return C.ChaosCommand(id=cid, op="inject", fault=table, from_step=from_step, units=units,
                               roles=tuple(role or ()))
 
-    _send_command(build, connect, fleet, at_step, ahead, timeout, now)
+    _send_command(build, connect, fleet, at_step, ahead, timeout, now, zenoh_config, connect_timeout)
 
 
 @chaos_app.command("clear")
@@ -218,6 +232,8 @@ def chaos_clear(
     connect: Connect = "tcp/127.0.0.1:7447",
     fleet: Fleet = "default",
     timeout: Timeout = 2.0,
+    zenoh_config: ZenohConfig = None,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT_S,
 ) -> None:
     """End faults (plan and injected) on a running fleet's chaos links."""
     from chaos import commands as C
@@ -228,7 +244,7 @@ def chaos_clear(
         return C.ChaosCommand(id=cid, op="clear", ids=tuple(fault_id or ()), from_step=from_step,
                               roles=tuple(role or ()))
 
-    _send_command(build, connect, fleet, at_step, ahead, timeout, now)
+    _send_command(build, connect, fleet, at_step, ahead, timeout, now, zenoh_config, connect_timeout)
 
 
 # --------------------------------------------------------------------------- run

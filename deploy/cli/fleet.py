@@ -9,9 +9,12 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from common.endpoints import ConnectError, EndpointError
 from common.scenario import Scenario
 from deploy.cli.options import (
+    CONNECT_TIMEOUT_S,
     Connect,
+    ConnectTimeout,
     Fleet,
     NoReport,
     Out,
@@ -19,12 +22,15 @@ from deploy.cli.options import (
     ScenarioName,
     Seed,
     Steps,
+    ZenohConfig,
+    check_connect,
     console,
     fail,
     load_scenario,
     path_text,
     progress_bar,
     protocol_fleet_ok,
+    zenoh_failures,
 )
 from deploy.outputs.summary import finish_run
 
@@ -56,8 +62,14 @@ def fleet_up(
                                                "other as Zenoh peers on loopback (stepping ~10 % faster); the router "
                                                "then only introduces them, and a router fault no longer cuts the "
                                                "control link. Embedded router only.")] = False,
+    zenoh_config: ZenohConfig = None,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT_S,
 ) -> None:
-    """Start a router (unless --connect), the cloud and one edge process per UAV, and fly the scenario.
+    """Start a router (unless --connect or --zenoh-config), the cloud and one edge process per UAV, and fly
+    the scenario.
+
+    With --zenoh-config (a kit's launcher.json5) the fleet uses the router that file names; the cloud and
+    edges it starts use the role files beside it (cloud.json5, edge-<id>.json5) when they are there.
 
     Lockstep by default: a clock steps every service over Zenoh, so the run is reproducible and gives
     the same numbers as `neurotwin sim`. Writes report.json (mode "fleet"), the flight record and every
@@ -71,13 +83,23 @@ def fleet_up(
         protocol_fleet_ok(fleet)
     except ValueError as exc:
         fail(str(exc))
-    if direct_links and connect:
-        fail("--direct-links needs the embedded router (its peers listen on loopback): drop --connect")
+    if direct_links and (connect or zenoh_config):
+        fail("--direct-links needs the embedded router (its peers listen on loopback): drop --connect/--zenoh-config")
+    check_connect(connect, zenoh_config=zenoh_config)
+    if zenoh_config is not None:
+        from deploy.launcher.fleet import kit_role_configs
+
+        with zenoh_failures():
+            roles = kit_role_configs(zenoh_config, sc.uav_ids)
+        if roles and agents_per_process > 1:
+            fail(f"--agents-per-process {agents_per_process}: the kit of {zenoh_config} has one edge identity "
+                 "per UAV (edge-<id>.json5); use 1")
     run_dir = new_run_dir(out, sc, "fleet")
     t0 = time.perf_counter()
     try:
         options = {"connect": connect, "fleet": fleet, "log_level": log_level, "realtime": realtime, "speed": speed,
-                   "agents_per_process": agents_per_process, "fork_services": fork, "direct_links": direct_links}
+                   "agents_per_process": agents_per_process, "fork_services": fork, "direct_links": direct_links,
+                   "zenoh_config": zenoh_config, "connect_timeout_s": connect_timeout}
         if quiet:
             result = run_fleet(sc, run_dir, **options)
         else:
@@ -95,6 +117,10 @@ def fleet_up(
                 result = run_fleet(sc, run_dir, on_batch=update, **options)
     except FleetError as exc:
         fail(f"{exc}\n(logs in {run_dir / 'logs'})", code=1)
+    except EndpointError as exc:
+        fail(str(exc))
+    except ConnectError as exc:
+        fail(str(exc), code=1)
     except KeyboardInterrupt:
         fail("interrupted; every process was stopped", code=130)
     finish_run(sc, result, "fleet", time.perf_counter() - t0, out, quiet, run_dir=run_dir,
@@ -110,20 +136,22 @@ def fleet_status(
     once: Annotated[bool, typer.Option("--once", help="Print one snapshot after --duration seconds and exit.")] = False,
     duration: Annotated[float, typer.Option("--duration", min=0.1, help="Seconds to listen before --once.")] = 2.0,
     expect: Annotated[int, typer.Option("--expect", min=0, help="UAVs 1..N must be up (exit 1 if not).")] = 0,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT_S,
 ) -> None:
     """A live table of the cloud and every UAV, from liveliness and telemetry (Ctrl-C to stop)."""
     from deploy.tools.status import run_status
 
     if connect is None and zenoh_config is None:
         fail("need --connect ENDPOINT or --zenoh-config FILE")
+    check_connect(connect, zenoh_config=zenoh_config)
     try:
         protocol_fleet_ok(fleet)
-        ok = run_status([connect] if connect else [], fleet=fleet, zenoh_config=path_text(zenoh_config),
-                        duration_s=duration if once else None, expect=expect, console=console)
+        with zenoh_failures("cannot reach the fleet: "):
+            ok = run_status([connect] if connect else [], fleet=fleet, zenoh_config=path_text(zenoh_config),
+                            duration_s=duration if once else None, expect=expect, console=console,
+                            connect_timeout_s=connect_timeout)
     except ValueError as exc:
         fail(str(exc))
-    except Exception as exc:  # zenoh.ZError: no router there
-        fail(f"cannot reach the fleet: {exc}", code=1)
     if expect and not ok:
         raise typer.Exit(1)
 

@@ -7,6 +7,8 @@ gives a one-line message naming what is wrong and exit status 2, never a traceba
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -14,6 +16,7 @@ import typer
 from rich.markup import escape
 
 from common import scenario as scenario_mod
+from common.endpoints import DEFAULT_CONNECT_TIMEOUT_S, ConnectError, EndpointError, check_endpoint
 from common.scenario import Scenario, ScenarioError
 from deploy.outputs.terminal import console, err_console
 
@@ -36,12 +39,40 @@ FleetKeyFile = Annotated[Path | None, typer.Option(
          "reject unsigned, forged and replayed ones. Without it references are not authenticated.")]
 ZenohConfig = Annotated[Path | None, typer.Option(
     "--zenoh-config", help="Zenoh client json5 (credentials, TLS), e.g. from `neurotwin certs`.")]
+ConnectTimeout = Annotated[float, typer.Option(
+    "--connect-timeout", min=0.1, help="Seconds to wait for the router at start; then exit 1 with a message.")]
+CONNECT_TIMEOUT_S = DEFAULT_CONNECT_TIMEOUT_S
 
 
 def fail(message: str, code: int = 2) -> None:
     """Print a clear error and exit non-zero (the message is text, not Rich markup: ``[plots]`` stays)."""
-    err_console.print(f"[bold red]error:[/] {escape(message)}")
+    err_console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True)  # a line is not cut at 80 columns
     raise typer.Exit(code)
+
+
+@contextlib.contextmanager
+def zenoh_failures(what: str = "") -> Iterator[None]:
+    """A malformed endpoint or Zenoh config: one line, exit 2; a router that does not answer (or
+    cannot listen): one line, exit 1 (`common.endpoints`)."""
+    try:
+        yield
+    except EndpointError as exc:
+        fail(str(exc))
+    except ConnectError as exc:
+        fail(f"{what}{exc}", code=1)
+
+
+def check_connect(endpoint: str | None, option: str = "--connect", zenoh_config: Path | None = None) -> None:
+    """Refuse a malformed ``--connect`` or ``--zenoh-config`` before anything starts."""
+    from common.endpoints import load_config
+
+    try:
+        if endpoint is not None:
+            check_endpoint(endpoint)
+        if zenoh_config is not None:
+            load_config(zenoh_config)
+    except EndpointError as exc:
+        fail(f"{option}: {exc}" if endpoint is not None and str(endpoint) in str(exc) else str(exc))
 
 
 def load_scenario(name: str | None, path: Path | None, seed: int | None, steps: int | None = None) -> Scenario:

@@ -9,6 +9,8 @@ import typer
 
 from common.scenario import ScenarioError
 from deploy.cli.options import (
+    CONNECT_TIMEOUT_S,
+    ConnectTimeout,
     Fleet,
     FleetKeyFile,
     ScenarioFile,
@@ -16,12 +18,14 @@ from deploy.cli.options import (
     Seed,
     Steps,
     ZenohConfig,
+    check_connect,
     console,
     endpoints,
     fail,
     fleet_key,
     load_scenario,
     path_text,
+    zenoh_failures,
 )
 
 Realtime = Annotated[bool, typer.Option("--realtime", help="Pace on the wall clock (a fleet started with "
@@ -35,16 +39,28 @@ def router(
                                                 "(deploy/zenoh/router.json5: access control, TLS); "
                                                 "--listen replaces its endpoints.")] = None,
 ) -> None:
-    """Run a Zenoh router (a Zenoh session in router mode); the official zenohd works as a drop-in."""
+    """Run a Zenoh router (a Zenoh session in router mode); the official zenohd works as a drop-in.
+    Says "listening" once it listens; a taken port or a bad endpoint or config is one line, non-zero."""
+    from common.endpoints import EndpointError, check_endpoint, load_config
     from deploy.launcher.router import _listening, run_router
 
     endpoints = listen or ([] if config else ["tcp/127.0.0.1:7447"])
-    shown = endpoints or _listening(str(config))
-    console.print(f"router listening on {', '.join(shown)}{f' with {config}' if config else ''} (Ctrl-C to stop)")
     try:
-        run_router(endpoints, connect=connect or [], config_file=str(config) if config else None)
-    except Exception as exc:  # zenoh.ZError: a bad config file, a taken port
-        fail(f"router: {exc}", code=1)
+        for option, values in (("--listen", listen), ("--connect", connect)):
+            for value in values or []:
+                check_endpoint(value, listen=option == "--listen")
+        option = "--config"
+        if config is not None:
+            load_config(config, section="listen")
+    except EndpointError as exc:
+        fail(f"{option}: {exc}")
+
+    def ready(session) -> None:
+        shown = endpoints or _listening(str(config))
+        console.print(f"router listening on {', '.join(shown)}{f' with {config}' if config else ''} (Ctrl-C to stop)")
+
+    with zenoh_failures("router: "):
+        run_router(endpoints, connect=connect or [], config_file=str(config) if config else None, on_ready=ready)
 
 
 def cloud(
@@ -57,17 +73,21 @@ def cloud(
     fleet_key_file: FleetKeyFile = None,
     zenoh_config: ZenohConfig = None,
     realtime: Realtime = False,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT_S,
 ) -> None:
     """Run the cloud service: virtual twin, CVT and control law; publishes uav/<id>/ref (signed with the fleet key)."""
     import logging
 
     from deploy.launcher.process import serve_cloud
 
+    check_connect(connect, zenoh_config=zenoh_config)
     sc = load_scenario(scenario, scenario_file, seed, steps)
     logging.basicConfig(level="INFO")
     key = fleet_key(fleet_key_file)
-    raise typer.Exit(serve_cloud(sc, endpoints(connect, zenoh_config), fleet, fleet_key=key,
-                                 zenoh_config=path_text(zenoh_config), realtime=realtime))
+    with zenoh_failures("cloud: "):
+        code = serve_cloud(sc, endpoints(connect, zenoh_config), fleet, fleet_key=key,
+                           zenoh_config=path_text(zenoh_config), realtime=realtime, connect_timeout_s=connect_timeout)
+    raise typer.Exit(code)
 
 
 def edge(
@@ -81,6 +101,7 @@ def edge(
     zenoh_config: ZenohConfig = None,
     checkpoint_dir: Annotated[Path | None, typer.Option(help="Folder for SNN checkpoints (resumed from).")] = None,
     realtime: Realtime = False,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT_S,
 ) -> None:
     """Run one edge agent (or several in one process): SNN and plant; gets the scenario from the cloud
     unless given one."""
@@ -88,6 +109,7 @@ def edge(
 
     from deploy.launcher.process import parse_uavs, serve_edge
 
+    check_connect(connect, zenoh_config=zenoh_config)
     try:
         uavs = parse_uavs(uav)
     except ValueError as exc:
@@ -98,9 +120,10 @@ def edge(
     logging.basicConfig(level="INFO")
     key = fleet_key(fleet_key_file)
     try:
-        code = serve_edge(uavs, endpoints(connect, zenoh_config), fleet, sc, fleet_key=key,
-                          zenoh_config=path_text(zenoh_config), checkpoint_dir=path_text(checkpoint_dir),
-                          realtime=realtime)
+        with zenoh_failures("edge: "):
+            code = serve_edge(uavs, endpoints(connect, zenoh_config), fleet, sc, fleet_key=key,
+                              zenoh_config=path_text(zenoh_config), checkpoint_dir=path_text(checkpoint_dir),
+                              realtime=realtime, connect_timeout_s=connect_timeout)
     except ScenarioError as exc:
         fail(str(exc))
     raise typer.Exit(code)

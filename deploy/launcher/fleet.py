@@ -51,10 +51,11 @@ import numpy as np
 from chaos.experiment import ProcessFault
 from common import auth, harness, protocol
 from common.clock import batch_plan
+from common.endpoints import EndpointError, load_config
 from common.protocol import DecodeStats
 from common.records import MODE_CODES, FlightRecord
 from common.scenario import Scenario, dumps
-from common.transport import ZenohTransport, free_loopback_port
+from common.transport import ZenohTransport, free_loopback_port, zenoh_client_config
 from deploy.launcher.sim import LinkCounters, SimResult
 from deploy.launcher.zygote import ForkedProcess, Zygote, ZygoteError, batch_scheduling, die_with_parent
 
@@ -400,6 +401,31 @@ def _tokens_of(target: str, fleet: str, ids: list[int], rec: FleetRecorder) -> s
     return {protocol.uav_alive_key(fleet, int(target.split(":", 1)[1]))}
 
 
+def kit_role_configs(launcher_config: Path, ids: Sequence[int]) -> dict[str, Path]:
+    """The client configs beside ``launcher_config`` (a kit of `neurotwin certs`): ``cloud`` and
+    ``edge-<id>`` for every UAV, or {} when there is no cloud.json5 there (then every service uses
+    ``launcher_config`` itself). `common.endpoints.EndpointError` for a bad file, or a kit without
+    one of the UAVs."""
+    load_config(launcher_config)
+    folder = Path(launcher_config).parent
+    if not (folder / "cloud.json5").is_file():
+        return {}
+    roles = {"cloud": folder / "cloud.json5"} | {f"edge-{u}": folder / f"edge-{u}.json5" for u in ids}
+    missing = [name for name, path in roles.items() if not path.is_file()]
+    if missing:
+        raise EndpointError(f"the kit in {folder} has no {', '.join(m + '.json5' for m in missing)} "
+                            "(add UAVs with `neurotwin certs KIT --add-uavs ...`)")
+    for path in roles.values():
+        load_config(path)
+    return roles
+
+
+def _role_args(roles: dict[str, Path], role: str, zenoh_config: Path | None) -> list[str]:
+    if zenoh_config is None:
+        return []
+    return ["--zenoh-config", str(roles.get(role, zenoh_config))]
+
+
 def run_fleet(
     scenario: Scenario,
     run_dir: Path,
@@ -416,6 +442,8 @@ def run_fleet(
     agents_per_process: int = 1,
     fork_services: bool = True,
     direct_links: bool = False,
+    zenoh_config: Path | None = None,
+    connect_timeout_s: float = START_TIMEOUT_S,
 ) -> SimResult:
     """Launch and run the whole fleet; returns the same result type as `deploy.launcher.sim.run_sim`.
 
@@ -423,7 +451,10 @@ def run_fleet(
     (`deploy.launcher.zygote`: the same processes, each its own, without ~0.25 s of imports each); False
     starts every one as a fresh interpreter. ``direct_links`` (embedded router only): the cloud and
     edges are Zenoh peers on loopback, linked straight to each other (`zenoh_peer_config`): the
-    control link skips the router, so a router fault no longer cuts it.
+    control link skips the router, so a router fault no longer cuts it. ``zenoh_config``: the
+    launcher's client json5 (a kit's launcher.json5, `kit_role_configs`): the router it names is
+    used, the services get their roles' files; ``connect_timeout_s`` bounds the wait for an outside
+    router (`common.endpoints.ConnectError`).
 
     ``process_faults`` (`chaos.experiment.ProcessFault`: ``kill`` = SIGKILL, ``pause`` = SIGSTOP,
     ``resume`` = SIGCONT, ``restart`` = kill if running and start again) are applied as the run
@@ -446,23 +477,29 @@ def run_fleet(
     ids = scenario.uav_ids
     if agents_per_process < 1:
         raise FleetError(f"--agents-per-process must be >= 1 (got {agents_per_process})")
-    if direct_links and connect is not None:
+    if direct_links and (connect is not None or zenoh_config is not None):
         raise FleetError("--direct-links needs the embedded router (its peers listen on loopback), not --connect")
+    roles = kit_role_configs(zenoh_config, ids) if zenoh_config is not None else {}
     applied: list[dict] = []
     try:
         if fork_services:  # first: its preload runs while the router starts
             procs.start_zygote(run_dir)
-        if connect is None:
+        if connect is None and zenoh_config is None:
             endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
             argv["router"] = python_argv("deploy.launcher.router", "--listen", endpoint)
             procs.start("router", argv["router"])
-        else:
+        else:  # an outside router: reach it before starting anything (a clear error, not a hang)
             endpoint = connect
+            transport = ZenohTransport(zenoh_client_config([connect] if connect else [], lease_ms=lease_ms,
+                                                           config_file=str(zenoh_config) if zenoh_config else None,
+                                                           connect_timeout_ms=int(connect_timeout_s * 1000)))
         key_file = run_dir / "fleet.key"  # a fresh fleet key per run (mode 0600): the cloud signs, edges verify
         key_file.unlink(missing_ok=True)
         auth.write_key_file(key_file)
-        common_args = ["--connect", endpoint, "--fleet", fleet, "--scenario-file", str(scenario_path),
-                       "--log-level", log_level, "--fleet-key-file", str(key_file), "--lease-ms", str(lease_ms)]
+        common_args = ["--connect", endpoint] if endpoint else []
+        common_args += ["--fleet", fleet, "--scenario-file", str(scenario_path),
+                       "--log-level", log_level, "--fleet-key-file", str(key_file), "--lease-ms", str(lease_ms),
+                       "--connect-timeout", str(START_TIMEOUT_S)]  # the launcher waits for the router itself
         if chaos_plan is None:  # every fleet has chaos links (an empty plan), so `chaos inject` works
             chaos_plan = run_dir / "chaos_plan.toml"
             if not chaos_plan.exists():
@@ -472,7 +509,8 @@ def run_fleet(
             common_args += ["--realtime"]
         if direct_links:
             common_args += ["--direct-links"]
-        argv["cloud"] = python_argv("deploy.launcher.process", "cloud", *common_args)
+        argv["cloud"] = python_argv("deploy.launcher.process", "cloud", *common_args, *_role_args(roles, "cloud",
+                                                                                                  zenoh_config))
         procs.start("cloud", argv["cloud"])
         for group in edge_groups(ids, agents_per_process):
             name = edge_process_name(group)
@@ -484,11 +522,13 @@ def run_fleet(
                 procs.batch.add(name)
             spec = str(group[0]) if len(group) == 1 else f"{group[0]}-{group[-1]}"
             argv[name] = python_argv("deploy.launcher.process", "edge", "--uav", spec, *common_args,
-                                     "--checkpoint-dir", str(run_dir / "checkpoints"))
+                                     "--checkpoint-dir", str(run_dir / "checkpoints"),
+                                     *_role_args(roles, f"edge-{group[0]}", zenoh_config))
             procs.start(name, argv[name])
             for uav in group:
                 hosts[f"edge:{uav}"] = name
-        transport = ZenohTransport.connect([endpoint], lease_ms=lease_ms)
+        if transport is None:
+            transport = ZenohTransport.connect([endpoint], lease_ms=lease_ms)
         recorder = FleetRecorder(transport, scenario, fleet)
         procs.recorder = recorder
         wanted = {protocol.cloud_alive_key(fleet)} | {protocol.uav_alive_key(fleet, u) for u in ids}

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from common import protocol
+from common.endpoints import DEFAULT_CONNECT_TIMEOUT_S, ConnectError
 from common.scenario import Scenario, ScenarioError, load_builtin, load_file, loads
 from common.transport import Transport, ZenohTransport, zenoh_client_config, zenoh_peer_config
 
@@ -51,20 +52,24 @@ def _stop_on_signals() -> threading.Event:
 
 
 def open_transport(connect: list[str], lease_ms: int | None = None, zenoh_config: str | None = None,
-                   direct_links: bool = False) -> Transport:
+                   direct_links: bool = False, connect_timeout_s: float | None = None) -> Transport:
     """The plain Zenoh transport, a client (a peer with ``direct_links``); the chaos layer wraps it when asked.
 
     ``zenoh_config``: a client json5 file (credentials, TLS; see deploy/zenoh/) to start from;
     ``connect`` (if not empty) replaces its endpoints. ``direct_links``: a peer on loopback that
     links directly to the other services (`common.transport.zenoh_peer_config`; one host only).
+    ``connect_timeout_s``: `common.endpoints.ConnectError` when no router answers in that time
+    (None: wait for one).
     """
+    timeout_ms = -1 if connect_timeout_s is None else max(1, int(connect_timeout_s * 1000))
     if direct_links:
         if zenoh_config:
             raise ValueError("--direct-links cannot be combined with --zenoh-config (a peer listens on loopback)")
-        return ZenohTransport(zenoh_peer_config(connect, lease_ms=lease_ms))
-    if zenoh_config:
-        return ZenohTransport(zenoh_client_config(connect, lease_ms=lease_ms, config_file=zenoh_config))
-    return ZenohTransport.connect(connect, lease_ms=lease_ms)
+        config = zenoh_peer_config(connect, lease_ms=lease_ms)
+        config.insert_json5("connect/timeout_ms", str(timeout_ms))
+        return ZenohTransport(config)
+    return ZenohTransport(zenoh_client_config(connect, lease_ms=lease_ms, config_file=zenoh_config or None,
+                                              connect_timeout_ms=timeout_ms))
 
 
 def load_fleet_key(path: str | None) -> bytes | None:
@@ -117,12 +122,13 @@ def with_chaos(transport: Transport, chaos_plan: str | None, role: str, fleet: s
 
 def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", stop: threading.Event | None = None,
                 lease_ms: int | None = None, fleet_key: bytes | None = None, zenoh_config: str | None = None,
-                chaos_plan: str | None = None, realtime: bool = False, direct_links: bool = False) -> int:
+                chaos_plan: str | None = None, realtime: bool = False, direct_links: bool = False,
+                connect_timeout_s: float | None = None) -> int:
     from cloud_service.service import CloudService
 
     stop = stop or _stop_on_signals()
-    transport = with_chaos(open_transport(connect, lease_ms, zenoh_config, direct_links), chaos_plan, "cloud", fleet,
-                           scenario.dt, realtime)
+    transport = with_chaos(open_transport(connect, lease_ms, zenoh_config, direct_links, connect_timeout_s),
+                           chaos_plan, "cloud", fleet, scenario.dt, realtime)
     try:
         service = CloudService(transport, scenario, fleet, fleet_key=fleet_key)
         log.info("cloud up: fleet %s, scenario %s, %d UAVs", fleet, scenario.name, scenario.n_uavs)
@@ -155,13 +161,13 @@ def parse_uavs(spec: str) -> list[int]:
 def serve_edge(uav: int | list[int], connect: list[str], fleet: str = "default", scenario: Scenario | None = None,
                stop: threading.Event | None = None, lease_ms: int | None = None, fleet_key: bytes | None = None,
                zenoh_config: str | None = None, checkpoint_dir: str | None = None, chaos_plan: str | None = None,
-               realtime: bool = False, direct_links: bool = False) -> int:
+               realtime: bool = False, direct_links: bool = False, connect_timeout_s: float | None = None) -> int:
     """Run one edge agent, or several in one host process (one session, one thread per agent)."""
     from edge_agent.service import EdgeService
 
     uavs = [uav] if isinstance(uav, int) else list(uav)
     stop = stop or _stop_on_signals()
-    plain = open_transport(connect, lease_ms, zenoh_config, direct_links)
+    plain = open_transport(connect, lease_ms, zenoh_config, direct_links, connect_timeout_s)
     services: list[EdgeService] = []
     try:
         scenario = scenario or fetch_scenario(plain, fleet)
@@ -204,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenario-file", default=None)
     parser.add_argument("--uav", default=None, help="edge: UAV id, or ids for one host process (1-50, 1-5,7)")
     parser.add_argument("--lease-ms", type=int, default=None)
+    parser.add_argument("--connect-timeout", type=float, default=DEFAULT_CONNECT_TIMEOUT_S,
+                        help="seconds to wait for the router at start (exit 1 if none answers)")
     parser.add_argument("--log-level", default="WARNING")
     parser.add_argument("--realtime", action="store_true", help="pace on the wall clock (default: lockstep)")
     parser.add_argument("--checkpoint-dir", default=None,
@@ -225,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ScenarioError("the cloud needs --scenario or --scenario-file")
             return serve_cloud(scenario, args.connect, args.fleet, lease_ms=args.lease_ms, fleet_key=key,
                                zenoh_config=args.zenoh_config, chaos_plan=args.chaos_plan, realtime=args.realtime,
-                               direct_links=args.direct_links)
+                               direct_links=args.direct_links, connect_timeout_s=args.connect_timeout)
         if args.uav is None:
             raise ScenarioError("an edge needs --uav ID (or a range, 1-50)")
         uavs = parse_uavs(args.uav)
@@ -233,10 +241,14 @@ def main(argv: list[str] | None = None) -> int:
             raise ScenarioError(f"--uav {args.uav}: scenario {scenario.name} has UAVs 1..{scenario.n_uavs}")
         return serve_edge(uavs, args.connect, args.fleet, scenario, lease_ms=args.lease_ms, fleet_key=key,
                           zenoh_config=args.zenoh_config, checkpoint_dir=args.checkpoint_dir,
-                          chaos_plan=args.chaos_plan, realtime=args.realtime, direct_links=args.direct_links)
-    except (ScenarioError, ValueError) as exc:
+                          chaos_plan=args.chaos_plan, realtime=args.realtime, direct_links=args.direct_links,
+                          connect_timeout_s=args.connect_timeout)
+    except (ScenarioError, ValueError) as exc:  # EndpointError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except ConnectError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -154,7 +154,8 @@ def _signed(signed: bool | None, mixed: bool = False) -> str:
 
 
 def run_status(connect: list[str], *, fleet: str = "default", zenoh_config: str | None = None,
-               duration_s: float | None = None, expect: int = 0, refresh_s: float = 0.5, console=None) -> bool:
+               duration_s: float | None = None, expect: int = 0, refresh_s: float = 0.5, console=None,
+               connect_timeout_s: float = 5.0) -> bool:
     """Show the live table until Ctrl-C, or for ``duration_s`` and then print one snapshot.
 
     Returns `FleetView.up(expect)` at the end (True when ``expect`` is 0 and the cloud is up).
@@ -165,7 +166,8 @@ def run_status(connect: list[str], *, fleet: str = "default", zenoh_config: str 
     from common.transport import ZenohTransport, zenoh_client_config
 
     console = console or Console()
-    transport = ZenohTransport(zenoh_client_config(connect, config_file=zenoh_config))
+    transport = ZenohTransport(zenoh_client_config(connect, config_file=zenoh_config,
+                                                   connect_timeout_ms=int(connect_timeout_s * 1000)))
     view = FleetView(transport, fleet)
     try:
         if duration_s is not None:
