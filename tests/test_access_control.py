@@ -123,31 +123,23 @@ def test_shipped_configs_are_the_generators_and_parse():
         zenoh.Config.from_file(str(path))
 
 
-def test_short_fleet_through_the_secured_router(secured, tmp_path, monkeypatch):
-    """Every process with its own role config (cloud.json5, edge-<i>.json5, launcher.json5): the run completes
-    and equals the sim (the ACL lets the real traffic through)."""
-    kit, endpoint = secured
+def test_short_fleet_through_the_secured_router(secured, tmp_path):
+    """`fleet up --zenoh-config launcher.json5`: the launcher uses the kit's launcher role and every
+    service its own role config beside it (cloud.json5, edge-<i>.json5): the run completes and equals
+    the sim (the ACL lets the real traffic through)."""
+    kit, _ = secured
     import deploy.launcher.fleet as fleet_mod
     from common.scenario import load_builtin
     from deploy.launcher.sim import run_sim
 
-    original = fleet_mod.python_argv
-
-    def argv(module: str, *args: str) -> list[str]:
-        if module == "deploy.launcher.process":
-            role = "cloud" if args[0] == "cloud" else f"edge-{args[args.index('--uav') + 1]}"
-            args = (*args, "--zenoh-config", str(kit.client(role)))
-        return original(module, *args)
-
-    monkeypatch.setattr(fleet_mod, "python_argv", argv)
-    monkeypatch.setattr(fleet_mod.ZenohTransport, "connect",
-                        classmethod(lambda cls, endpoints, **kw: client(kit, "launcher")))
     sc = load_builtin("flock6").with_steps(60)
-    result = fleet_mod.run_fleet(sc, tmp_path, connect=endpoint)
+    result = fleet_mod.run_fleet(sc, tmp_path, zenoh_config=kit.client("launcher"))
     sim = run_sim(sc)
     np.testing.assert_allclose(result.record.edge_p, sim.record.edge_p, rtol=0, atol=1e-12)
     assert np.array_equal(result.counters.ref_bytes, sim.counters.ref_bytes)
     assert result.timings["edge_rejected"] == 0
+    logs = {p.name: p.read_text() for p in (tmp_path / "logs").glob("*.log")}
+    assert "router.log" not in logs  # the kit's router, not an embedded one
 
 
 def test_fleet_view_table_from_liveliness_and_telemetry():

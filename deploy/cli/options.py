@@ -124,17 +124,22 @@ def fleet_key(path: Path | None) -> bytes | None:
         raise
 
 
-def uav_ids(spec: str) -> list[int]:
-    """``N`` (1..N), ``A-B`` or a comma list of those, as sorted unique UAV ids."""
+def uav_ids(spec: str, option: str = "--uavs", count: bool = True) -> list[int]:
+    """``N`` (1..N, N >= 1; with ``count`` False the id N), ``A-B`` or a comma list of those, as
+    sorted unique UAV ids."""
     spec = spec.strip()
-    if spec.isdigit():
+    if spec.isdigit() and count:
+        if int(spec) < 1:
+            raise ValueError(f"{option} {spec}: need at least 1 UAV")
         return list(range(1, int(spec) + 1))
     ids: list[int] = []
     for part in spec.split(","):
         a, _, b = part.strip().partition("-")
         if not a.isdigit() or (b and not b.isdigit()):
-            raise ValueError(f"--uavs {spec!r}: use N, A-B or a comma list of ids")
+            raise ValueError(f"{option} {spec!r}: use N, A-B or a comma list of ids")
+        if b and int(b) < int(a):
+            raise ValueError(f"{option} {spec!r}: {part.strip()!r} is an empty range")
         ids += list(range(int(a), int(b) + 1)) if b else [int(a)]
     if not ids or min(ids) < 1:
-        raise ValueError(f"--uavs {spec!r}: no UAV ids (ids start at 1)")
+        raise ValueError(f"{option} {spec!r}: no UAV ids (ids start at 1)")
     return sorted(set(ids))

@@ -74,7 +74,7 @@ def bench(
 
 def certs(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the kit into (created, mode 0700).")],
-    uavs: Annotated[str, typer.Option("--uavs", help="UAV ids: N (1..N), A-B or a comma list.")] = "6",
+    uavs: Annotated[str, typer.Option("--uavs", help="UAV ids: N (1..N, N >= 1), A-B or a comma list.")] = "6",
     router_host: Annotated[str, typer.Option("--router-host", help="Name or address the hosts reach the router "
                                              "by (in its certificate and the client configs).")] = "127.0.0.1",
     port: Annotated[int, typer.Option("--port", min=1, max=65535)] = 7447,
@@ -83,15 +83,33 @@ def certs(
                                                      "(paths in the configs); default OUT_DIR.")] = None,
     no_tls: Annotated[bool, typer.Option("--no-tls", help="tcp/ endpoints: user/password and ACL only.")] = False,
     days: Annotated[int, typer.Option("--days", min=1, help="Certificate validity.")] = 825,
+    force: Annotated[bool, typer.Option("--force", help="Replace a kit already in OUT_DIR (a new CA and fleet key: "
+                                        "every host needs the new files).")] = False,
+    add: Annotated[str | None, typer.Option(
+        "--add-uavs", help="Add these UAV ids (7, 7-9 or a comma list) to the kit in OUT_DIR with its CA; its "
+                           "router endpoint, TLS and install folder stay.")] = None,
 ) -> None:
     """Make the security kit of a multi-host fleet: CA + certificates (mutual TLS), router credentials,
     router.json5 with access control, one client json5 per role and the fleet key (deploy/README.md)."""
-    from deploy.tools.certs import make_kit
+    from deploy.tools.certs import add_uavs, kit_uavs, make_kit
 
+    if add is not None:
+        if force:
+            fail("--add-uavs keeps the kit's CA and --force replaces it: choose one")
+        try:
+            ids = uav_ids(add, "--add-uavs", count=False)
+            kit = add_uavs(out_dir, ids, days=days)
+            every = kit_uavs(out_dir)
+        except (ValueError, OSError) as exc:
+            fail(str(exc))
+        console.print(f"added UAVs {', '.join(map(str, ids))} to the kit in {out_dir} (it now has "
+                      f"{len(every)} UAVs): copy edge-<i>.json5 + edge-<i>*.pem + ca.pem + fleet.key to each new edge "
+                      "host, and the new router.json5 + credentials.txt to the router host, then restart the router.")
+        return
     try:
         ids = uav_ids(uavs)
         kit = make_kit(out_dir, ids, router_host=router_host, port=port, listen_host=listen_host,
-                       install_dir=install_dir, tls=not no_tls, days=days)
+                       install_dir=install_dir, tls=not no_tls, days=days, force=force)
     except (ValueError, OSError) as exc:
         fail(str(exc))
     console.print(f"kit for UAVs {ids[0]}..{ids[-1]} in {out_dir} ({len(kit.files)} files; keys and configs "

@@ -14,6 +14,11 @@ One command writes everything the hosts need (deploy/README.md says which file g
   (router endpoint, user/password, certificates) for ``--zenoh-config``;
 - ``fleet.key``: the key the cloud signs every reference with and the edges check (`common.auth`).
 
+An existing kit is never overwritten by accident: `make_kit` refuses a folder that holds one unless
+``force`` (then every file of the old kit goes, so no stale certificate stays), and `add_uavs` adds
+edges to a kit with its own CA (new edge certificates, passwords and configs; the router's
+credentials.txt and router.json5 rewritten for the new UAVs; every other file untouched).
+
 The configs name files by absolute path under ``--install-dir`` (default: OUT_DIR), the folder
 the kit will live in on the hosts (e.g. ``/etc/neurotwin``). The same files work with the
 official ``zenohd -c router.json5``.
@@ -42,8 +47,25 @@ ROLES = ("cloud", "launcher", "monitor")
 DEFAULT_PORT = 7447
 
 
+# a folder holding any of these holds a kit
+KIT_MARKERS = ("ca.pem", "ca-key.pem", "credentials.txt", "router.json5", "fleet.key", "cloud.json5")
+
+
+class KitError(ValueError):
+    """A kit that cannot be made or extended as asked (the message says why)."""
+
+
 def edge_user(uav: int) -> str:
     return f"edge-{int(uav)}"
+
+
+def _kit_files(out: Path) -> list[Path]:
+    """Every file of a kit in ``out`` (what `make_kit` writes, for any UAVs)."""
+    names = {*KIT_MARKERS, "credentials.txt"}
+    found = [out / n for n in names if (out / n).exists()]
+    for role in ("router", *ROLES, "edge-*"):
+        found += [p for pattern in (f"{role}.pem", f"{role}-key.pem", f"{role}.json5") for p in out.glob(pattern)]
+    return sorted(set(found))
 
 
 # --------------------------------------------------------------------------- access control
@@ -229,15 +251,24 @@ class Kit:
 
 def make_kit(out_dir: str | os.PathLike[str], uavs: Iterable[int], *, router_host: str = "127.0.0.1",
              port: int = DEFAULT_PORT, listen_host: str = "0.0.0.0", install_dir: str | os.PathLike[str] | None = None,
-             tls: bool = True, days: int = 825, fleet: str = "*") -> Kit:
-    """Write the whole kit into ``out_dir`` (created; existing kit files are replaced). See the module doc."""
+             tls: bool = True, days: int = 825, fleet: str = "*", force: bool = False) -> Kit:
+    """Write the whole kit into ``out_dir`` (created). A folder that already holds a kit is refused
+    (`KitError`) unless ``force``: then the old kit's files are removed first. See the module doc."""
     from cryptography.hazmat.primitives import serialization
 
     out = Path(out_dir)
+    uavs = [int(u) for u in uavs]
+    if not uavs or min(uavs) < 1:
+        raise KitError("a kit needs at least one UAV (ids start at 1)")
+    old = _kit_files(out) if out.is_dir() else []
+    if old and not force:
+        raise KitError(f"{out} already holds a kit ({', '.join(p.name for p in old[:3])}, ...): --force replaces it "
+                       "(a new CA: every host needs the new files), --add-uavs adds UAVs to it with its CA")
+    for p in old:
+        p.unlink()
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
     inst = Path(install_dir) if install_dir is not None else out.resolve()
-    uavs = [int(u) for u in uavs]
     users = [*ROLES, *(edge_user(u) for u in uavs)]
     kit = Kit(out)
     scheme = "tls" if tls else "tcp"
@@ -257,18 +288,111 @@ def make_kit(out_dir: str | os.PathLike[str], uavs: Iterable[int], *, router_hos
     _write_private(out / "credentials.txt", "".join(f"{u}:{p}\n" for u, p in kit.passwords.items()).encode())
     (out / "fleet.key").unlink(missing_ok=True)
     auth.write_key_file(out / "fleet.key")
-    rcfg = router_config(uavs, listen=[f"{scheme}/{listen_host}:{port}"], install_dir=inst, tls=tls, fleet=fleet)
-    (out / "router.json5").write_text(json5_text(rcfg, f"""
-NeuroTwin Zenoh router (neurotwin router --config router.json5, or zenohd -c router.json5).
-Made by `neurotwin certs` for UAVs {uavs[0] if uavs else '-'}..{uavs[-1] if uavs else '-'}; files under {inst}.
-Access control: default deny; only the cloud may put on uav/*/ref; edge-<i> only on its own keys."""))
+    _write_router(out, uavs, listen=[f"{scheme}/{listen_host}:{port}"], inst=inst, tls=tls, fleet=fleet)
     kit.files += [out / "credentials.txt", out / "fleet.key", out / "router.json5"]
     for u in users:
-        _write_private(out / f"{u}.json5", json5_text(
-            client_config(u, kit.passwords[u], connect=connect, install_dir=inst, tls=tls),
-            f"NeuroTwin Zenoh client config of role {u} (--zenoh-config). Holds its password: keep it 0600.",
-        ).encode())
-        kit.files.append(out / f"{u}.json5")
+        kit.files.append(_write_client(out, u, kit.passwords[u], connect=connect, inst=inst, tls=tls))
+    return kit
+
+
+def _write_router(out: Path, uavs: list[int], *, listen: list[str], inst: Path, tls: bool, fleet: str) -> None:
+    rcfg = router_config(uavs, listen=listen, install_dir=inst, tls=tls, fleet=fleet)
+    (out / "router.json5").write_text(json5_text(rcfg, f"""
+NeuroTwin Zenoh router (neurotwin router --config router.json5, or zenohd -c router.json5).
+Made by `neurotwin certs` for UAVs {_id_text(uavs)}; files under {inst}.
+Access control: default deny; only the cloud may put on uav/*/ref; edge-<i> only on its own keys."""))
+
+
+def _write_client(out: Path, user: str, password: str, *, connect: list[str], inst: Path, tls: bool) -> Path:
+    path = out / f"{user}.json5"
+    _write_private(path, json5_text(
+        client_config(user, password, connect=connect, install_dir=inst, tls=tls),
+        f"NeuroTwin Zenoh client config of role {user} (--zenoh-config). Holds its password: keep it 0600.",
+    ).encode())
+    return path
+
+
+def _id_text(ids: list[int]) -> str:
+    """``1..6`` for a run of ids, else a comma list."""
+    ids = sorted(ids)
+    if ids and ids == list(range(ids[0], ids[-1] + 1)):
+        return f"{ids[0]}..{ids[-1]}" if len(ids) > 1 else str(ids[0])
+    return ",".join(map(str, ids))
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    """A json5 file this module wrote (``//`` comment lines, then JSON)."""
+    try:
+        text = "".join(line for line in path.read_text(encoding="utf-8").splitlines(keepends=True)
+                       if not line.lstrip().startswith("//"))
+        return json.loads(text)
+    except (OSError, ValueError) as exc:
+        raise KitError(f"{path}: not a file `neurotwin certs` wrote ({exc})") from None
+
+
+def kit_uavs(out_dir: str | os.PathLike[str]) -> list[int]:
+    """The UAV ids of the kit in ``out_dir`` (its users ``edge-<id>`` in credentials.txt)."""
+    return sorted(int(u.removeprefix("edge-")) for u in _passwords(Path(out_dir))
+                  if u.startswith("edge-") and u.removeprefix("edge-").isdigit())
+
+
+def _passwords(out: Path) -> dict[str, str]:
+    try:
+        lines = (out / "credentials.txt").read_text(encoding="utf-8").splitlines()
+    except OSError as exc:
+        raise KitError(f"{out} holds no kit to add to ({exc.strerror}: credentials.txt)") from None
+    return dict(line.split(":", 1) for line in lines if ":" in line)
+
+
+def add_uavs(out_dir: str | os.PathLike[str], uavs: Iterable[int], *, days: int = 825) -> Kit:
+    """Add edges ``uavs`` to the kit in ``out_dir`` with its CA: their certificates, passwords and
+    configs; credentials.txt and router.json5 rewritten to let them in (restart the router with the
+    new files); the CA, fleet key and every other file unchanged. The router endpoint, listen
+    address, install folder, TLS and fleet are the kit's own. `KitError` for an id the kit has, or
+    a TLS kit without its CA key (ca-key.pem, kept offline: copy it back to add UAVs)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
+    out = Path(out_dir)
+    passwords = _passwords(out)
+    have = kit_uavs(out)
+    new = sorted({int(u) for u in uavs})
+    if not new or new[0] < 1:
+        raise KitError("--add-uavs: no UAV ids (ids start at 1)")
+    dup = [u for u in new if u in have]
+    if dup:
+        raise KitError(f"--add-uavs: UAV {dup[0]} is already in the kit in {out} (it has {_id_text(have)})")
+    router = _read_json(out / "router.json5")
+    cloud = _read_json(out / "cloud.json5")
+    tls = "link" in router.get("transport", {})
+    inst = Path(router["transport"]["auth"]["usrpwd"]["dictionary_file"]).parent
+    listen = list(router["listen"]["endpoints"])
+    connect = list(cloud["connect"]["endpoints"])
+    rule = next(r for r in router["access_control"]["rules"] if r["id"] == "cloud-send")
+    fleet = rule["key_exprs"][0].split("/")[1]
+    kit = Kit(out)
+    if tls:
+        if not (out / "ca-key.pem").is_file():
+            raise KitError(f"{out / 'ca-key.pem'} is not there (kept offline?): copy it back to add UAVs with the "
+                           "kit's CA")
+        pem = serialization.Encoding.PEM
+        ca_key = serialization.load_pem_private_key((out / "ca-key.pem").read_bytes(), password=None)
+        ca_cert = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
+        for u in new:
+            name = edge_user(u)
+            key, cert = make_cert(ca_key, ca_cert, name, (), days)
+            (out / f"{name}.pem").write_bytes(cert.public_bytes(pem))
+            _write_private(out / f"{name}-key.pem", _pem_key(key))
+            kit.files += [out / f"{name}.pem", out / f"{name}-key.pem"]
+    for u in new:
+        passwords[edge_user(u)] = secrets.token_urlsafe(18)
+    kit.passwords = passwords
+    _write_private(out / "credentials.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()).encode())
+    _write_router(out, sorted(have + new), listen=listen, inst=inst, tls=tls, fleet=fleet)
+    kit.files += [out / "credentials.txt", out / "router.json5"]
+    for u in new:
+        kit.files.append(_write_client(out, edge_user(u), passwords[edge_user(u)], connect=connect, inst=inst,
+                                       tls=tls))
     return kit
 
 
@@ -305,4 +429,5 @@ def write_shipped(folder: str | os.PathLike[str]) -> None:
         (Path(folder) / name).write_text(text, encoding="utf-8")
 
 
-__all__ = ["Kit", "access_control", "client_config", "make_ca", "make_cert", "make_kit", "router_config"]
+__all__ = ["Kit", "KitError", "access_control", "add_uavs", "kit_uavs",
+           "client_config", "make_ca", "make_cert", "make_kit", "router_config"]
