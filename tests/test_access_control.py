@@ -70,10 +70,10 @@ def client(kit, role: str) -> ZenohTransport:
 
 def test_client_without_credentials_cannot_connect(secured):
     kit, endpoint = secured
-    with pytest.raises(Exception, match="Unable to connect"):
+    with pytest.raises(Exception, match="no Zenoh router answered"):
         ZenohTransport(zenoh_client_config([endpoint], connect_timeout_ms=1500))
     bad = json.loads((kit.client("edge-1")).read_text().split("\n", 1)[1])  # json5 header comment, then JSON
-    with pytest.raises(Exception, match="Unable to connect"):  # right user, wrong password
+    with pytest.raises(Exception, match="no Zenoh router answered"):  # right user, wrong password
         ZenohTransport(zenoh_client_config([endpoint], connect_timeout_ms=1500, user="edge-1", password="guess",
                                            extra={"transport/link/tls": bad["transport"].get("link", {}).get("tls",
                                                                                                              {})}))
@@ -83,7 +83,7 @@ def test_tls_without_client_certificate_is_refused(secured):
     kit, endpoint = secured
     if not endpoint.startswith("tls/"):
         pytest.skip("tcp kit")
-    with pytest.raises(Exception, match="Unable to connect"):
+    with pytest.raises(Exception, match="no Zenoh router answered"):
         ZenohTransport(zenoh_client_config([endpoint], connect_timeout_ms=1500, user="cloud",
                                            password=kit.passwords["cloud"], tls_root_ca=str(kit.out_dir / "ca.pem")))
 
