@@ -530,6 +530,14 @@ class ZenohTransport:
         q = self._session.declare_queryable(key, on_query)
         return self._register(q, f"queryable {key}")
 
+    def liveliness_get(self, key_expr: str, timeout_s: float) -> list[str]:
+        """The keys of the liveliness tokens matching ``key_expr`` now, one entry per reply (Zenoh
+        1.10: a token of this session is answered once locally and once more by a router that
+        accepted it). Not part of `Transport`: for the plain transports' start-up checks."""
+        self._check()
+        replies = self._session.liveliness().get(key_expr, timeout=float(timeout_s))
+        return [str(r.ok.key_expr) for r in replies if r.ok is not None]
+
     def get(self, key: str, timeout_s: float) -> bytes | None:
         self._check()
         replies = self._session.get(key, timeout=float(timeout_s))
@@ -687,6 +695,10 @@ class LocalTransport:
     def get(self, key: str, timeout_s: float) -> bytes | None:
         self._check()
         return self._bus._get(key)
+
+    def liveliness_get(self, key_expr: str, timeout_s: float) -> list[str]:
+        self._check()
+        return [e.key for e in self._bus._matching("token", key_expr)]
 
     def close(self) -> None:
         """Undeclare this handle's entities; its tokens are reported gone, as on a process death."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -27,6 +29,18 @@ from deploy.cli.options import (
     path_text,
     zenoh_failures,
 )
+
+
+@contextlib.contextmanager
+def owner_failures() -> Iterator[None]:
+    """A token someone else holds, or one the router refuses: one line, exit 1."""
+    from deploy.launcher.ownership import OwnershipError
+
+    try:
+        yield
+    except OwnershipError as exc:
+        fail(str(exc), code=1)
+
 
 Realtime = Annotated[bool, typer.Option("--realtime", help="Pace on the wall clock (a fleet started with "
                                         "--realtime; default: lockstep, stepped by the clock).")]
@@ -84,7 +98,7 @@ def cloud(
     sc = load_scenario(scenario, scenario_file, seed, steps)
     logging.basicConfig(level="INFO")
     key = fleet_key(fleet_key_file)
-    with zenoh_failures("cloud: "):
+    with zenoh_failures("cloud: "), owner_failures():
         code = serve_cloud(sc, endpoints(connect, zenoh_config), fleet, fleet_key=key,
                            zenoh_config=path_text(zenoh_config), realtime=realtime, connect_timeout_s=connect_timeout)
     raise typer.Exit(code)
@@ -120,7 +134,7 @@ def edge(
     logging.basicConfig(level="INFO")
     key = fleet_key(fleet_key_file)
     try:
-        with zenoh_failures("edge: "):
+        with zenoh_failures("edge: "), owner_failures():
             code = serve_edge(uavs, endpoints(connect, zenoh_config), fleet, sc, fleet_key=key,
                               zenoh_config=path_text(zenoh_config), checkpoint_dir=path_text(checkpoint_dir),
                               realtime=realtime, connect_timeout_s=connect_timeout)

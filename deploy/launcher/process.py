@@ -23,6 +23,7 @@ from common import protocol
 from common.endpoints import DEFAULT_CONNECT_TIMEOUT_S, ConnectError
 from common.scenario import Scenario, ScenarioError, load_builtin, load_file, loads
 from common.transport import Transport, ZenohTransport, zenoh_client_config, zenoh_peer_config
+from deploy.launcher.ownership import OwnershipError, confirm_accepted, refuse_held
 
 log = logging.getLogger("neurotwin")
 
@@ -127,10 +128,18 @@ def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", 
     from cloud_service.service import CloudService
 
     stop = stop or _stop_on_signals()
-    transport = with_chaos(open_transport(connect, lease_ms, zenoh_config, direct_links, connect_timeout_s),
-                           chaos_plan, "cloud", fleet, scenario.dt, realtime)
+    plain = open_transport(connect, lease_ms, zenoh_config, direct_links, connect_timeout_s)
+    try:
+        token = [protocol.cloud_alive_key(fleet)]
+        refuse_held(plain, fleet, token, grace_s=_grace_s(lease_ms))
+        transport = with_chaos(plain, chaos_plan, "cloud", fleet, scenario.dt, realtime)
+    except BaseException:
+        plain.close()
+        raise
     try:
         service = CloudService(transport, scenario, fleet, fleet_key=fleet_key)
+        if not direct_links:  # a peer's token also reaches its peers straight: no router to ask
+            confirm_accepted(plain, token)
         log.info("cloud up: fleet %s, scenario %s, %d UAVs", fleet, scenario.name, scenario.n_uavs)
         try:
             (service.run_realtime if realtime else service.run_lockstep)(stop)
@@ -139,7 +148,14 @@ def serve_cloud(scenario: Scenario, connect: list[str], fleet: str = "default", 
             service.close()
     finally:
         transport.close()
+        plain.close()
     return 0
+
+
+def _grace_s(lease_ms: int | None) -> float:
+    """How long a start waits for a predecessor's token to go: the fleet's lease and a second more
+    (a killed process's link closes at once; a frozen one's token lasts its lease), else 3 s."""
+    return lease_ms / 1000 + 1.0 if lease_ms is not None else 3.0
 
 
 def parse_uavs(spec: str) -> list[int]:
@@ -174,10 +190,14 @@ def serve_edge(uav: int | list[int], connect: list[str], fleet: str = "default",
         bad = [u for u in uavs if not 1 <= u <= scenario.n_uavs]
         if bad:
             raise ScenarioError(f"--uav {bad[0]}: scenario {scenario.name} has UAVs 1..{scenario.n_uavs}")
+        tokens = [protocol.uav_alive_key(fleet, u) for u in uavs]
+        refuse_held(plain, fleet, tokens, grace_s=_grace_s(lease_ms))
         for u in uavs:
             transport = with_chaos(plain, chaos_plan, f"edge{u}", fleet, scenario.dt, realtime)
             ckpt = Path(checkpoint_dir) / f"edge{u}.npz" if checkpoint_dir else None
             services.append(EdgeService(transport, scenario, u, fleet, fleet_key=fleet_key, checkpoint=ckpt))
+        if not direct_links:
+            confirm_accepted(plain, tokens)
         log.info("edge %s up: fleet %s, scenario %s", ",".join(map(str, uavs)), fleet, scenario.name)
         threads = [threading.Thread(target=(s.run_realtime if realtime else s.run_lockstep), args=(stop,),
                                     name=f"edge{s.uav}", daemon=True) for s in services]
@@ -246,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, ValueError) as exc:  # EndpointError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except ConnectError as exc:
+    except (ConnectError, OwnershipError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
 
