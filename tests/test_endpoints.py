@@ -249,3 +249,15 @@ def test_certs_adds_uavs_with_the_kits_ca_and_the_router_lets_them_in(tmp_path):
             edge7.close()
     finally:
         helpers.stop_process(router)
+
+
+@pytest.mark.parametrize("argv, code", [
+    (["deploy.launcher.process", "cloud", "--scenario", "flock6", "--connect", "foo"], 2),
+    (["deploy.launcher.router", "--listen", "tcp/127.0.0.1"], 2),
+])
+def test_the_unit_commands_refuse_a_malformed_endpoint_in_one_line(argv, code):
+    """What the systemd units run (`python -m deploy.launcher.process|router`) answers as the CLI does."""
+    proc = subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True, timeout=30, cwd=ROOT, env=ENV)
+    assert proc.returncode == code, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and "WARNING" not in line]
+    assert len(lines) == 1 and "endpoint" in lines[0] and "Traceback" not in proc.stderr, proc.stderr

@@ -3,7 +3,8 @@
 A Zenoh session opened in router mode is a working router; clients in other processes connect
 to it. `run_router` blocks until SIGINT/SIGTERM (when run in the main thread) or until ``stop``
 is set, then closes the session so the process exits. Prints one line ``router ready <endpoints>``
-on stdout once listening, for launchers that wait for it.
+on stdout once listening, for launchers that wait for it; exit status 2 for a malformed endpoint or
+config, 1 when it cannot listen (one line on stderr).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from common.endpoints import EndpointError
 from common.transport import open_router
 
 
@@ -85,7 +87,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         run_router(listen, connect=args.connect, lease_ms=args.lease_ms, on_ready=ready, config_file=args.config)
-    except Exception as e:  # zenoh.ZError on a taken port or bad endpoint
+    except EndpointError as e:  # a malformed endpoint or config: bad input
+        print(f"router: {e}", file=sys.stderr, flush=True)
+        return 2
+    except Exception as e:  # ConnectError: a taken port, an address not on this host
         print(f"router: {e}", file=sys.stderr, flush=True)
         return 1
     return 0
