@@ -14,10 +14,13 @@ Keys live under ``neurotwin/<fleet>/`` (see DESIGN.md, "Wire protocol")::
 Every payload is a msgpack map ``{"v": 1, "k": <kind>, ...fields}``. Arrays travel as msgpack
 ``bin`` of little-endian float64 (``<f8``) or int32 (``<i4``): compact and bit-exact.
 
-Decoders validate type, shape, finiteness and range and raise only `ProtocolError`, whose
-``field`` names the offending field (``"payload"`` for framing problems). Constructors run the
-same validation, so a message that exists is a valid message. Services that must not raise
-(Zenoh callbacks) decode through `DecodeStats`, which counts rejections by field.
+Decoders are typed msgpack schemas (msgspec Structs: exact types, bounds, required and unknown
+fields, the version and kind as literals) plus what a schema cannot say: array sizes that depend
+on ``n``, finite floats within MAX_ABS inside the raw arrays, sorted UAV ids. They raise only
+`ProtocolError`, whose ``field`` names the offending field (``"payload"`` for framing problems).
+Constructors validate Python values (numpy scalars and lists converted) to the same rules, so a
+message that exists is a valid message. Services that must not raise (Zenoh callbacks) decode
+through `DecodeStats`, which counts rejections by field.
 """
 
 from __future__ import annotations
@@ -31,10 +34,12 @@ from dataclasses import dataclass
 from dataclasses import field as dc_field
 from functools import lru_cache
 from types import MappingProxyType
-from typing import Any, Self, TypeVar
+from typing import Annotated, Any, Literal, Self, TypeVar
 
 import msgpack
+import msgspec
 import numpy as np
+from msgspec import Meta, Struct
 
 SCHEMA_VERSION = 1
 ROOT = "neurotwin"
@@ -45,6 +50,7 @@ MAX_INT = 2**62  # bound on step, seq and counters
 MAX_BATCH = 100_000  # steps in one StateBatch
 MAX_STR = 64  # sender / ack name / mode length
 MAX_MAC = 64  # bytes
+MAX_TICKS_PER_BUNDLE = 64
 MODES = ("track", "hold", "failsafe")
 
 _F8 = np.dtype("<f8")
@@ -53,6 +59,7 @@ _I4_MAX = int(np.iinfo(_I4).max)
 _SMALL = 64  # arrays up to this size are range-checked through tolist (cheaper than numpy reductions)
 _FLEET_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+T = TypeVar("T")
 
 
 class ProtocolError(ValueError):
@@ -265,16 +272,22 @@ def _views_bytes(a: np.ndarray) -> bool:
 def _check_floats(field: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     if a.shape != shape:
         raise ProtocolError(f"shape must be {shape} (got {a.shape})", field)
-    # one pass: NaN fails every comparison, so this also rejects NaN and inf
+    a = _bounded(field, a)
+    a.setflags(write=False)
+    return a
+
+
+def _bounded(field: str, a: np.ndarray) -> np.ndarray:
+    """``a`` if every entry is finite with |x| <= MAX_ABS (NaN fails every comparison)."""
     if a.size <= _SMALL:
-        ok = all(-MAX_ABS <= x <= MAX_ABS for x in a.ravel().tolist())
+        xs = a.ravel().tolist()  # sum(|x|) <= MAX_ABS / 2 bounds every |x| whatever the rounding
+        ok = sum(map(abs, xs)) <= MAX_ABS / 2 or all(-MAX_ABS <= x <= MAX_ABS for x in xs)
     else:
         ok = bool(a.max() <= MAX_ABS) and bool(a.min() >= -MAX_ABS)
     if not ok:
         if not np.isfinite(a).all():
             raise ProtocolError("non-finite value (NaN or inf)", field)
         raise ProtocolError(f"|value| exceeds {MAX_ABS:g}", field)
-    a.setflags(write=False)
     return a
 
 
@@ -383,7 +396,119 @@ def _field_sets(required: tuple[str, ...], optional: tuple[str, ...]) -> tuple[f
 
 
 def _pack(obj: dict) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
+    """Standard msgpack, the bytes of ``msgpack.packb(obj, use_bin_type=True)`` (tests/test_wire_bytes.py)."""
+    return msgspec.msgpack.encode(obj)
+
+
+# --------------------------------------------------------------------------- wire schemas
+
+Uav = Annotated[int, Meta(ge=1, le=MAX_UAV)]
+Count = Annotated[int, Meta(ge=0, le=MAX_INT)]
+Text = Annotated[str, Meta(min_length=1, max_length=MAX_STR)]
+
+
+class _Wire(Struct, forbid_unknown_fields=True, gc=False):
+    """A message map as msgspec checks it: exact msgpack types, bounds, no unknown or missing field."""
+
+    v: Literal[1]
+
+
+class _RefWire(_Wire):
+    k: Literal["ref"]
+    uav: Uav
+    step: Count
+    seq: Count
+    u: bytes
+    sender: Text
+    twin: bytes | None = None
+    mac: Annotated[bytes, Meta(min_length=1, max_length=MAX_MAC)] | None = None
+
+
+class _StateWire(_Wire):
+    k: Literal["state"]
+    uav: Uav
+    seq: Count
+    step0: Count
+    n: Annotated[int, Meta(ge=1, le=MAX_BATCH)]
+    p: bytes
+    vel: bytes
+    u_hat: bytes
+    spikes: bytes
+    weight_updates: Count
+    mode: Literal["track", "hold", "failsafe"]
+    ref_seq: Annotated[int, Meta(ge=-1, le=MAX_INT)]
+    rejected: Count
+
+
+class _TickWire(_Wire):
+    k: Literal["tick"]
+    seq: Count
+    step0: Count
+    n: Annotated[int, Meta(ge=0, le=MAX_BATCH)]
+    need_refs: dict[int, int]  # ranges checked by `_need`, whose errors name the UAV
+    need_states: dict[int, int]
+    stop: bool
+    active: list[Uav] = []
+    cloud_up: bool = True
+    cloud_epoch: Count = 0
+
+
+class _TicksWire(_Wire):
+    k: Literal["ticks"]
+    ticks: Annotated[list[_TickWire], Meta(min_length=1, max_length=MAX_TICKS_PER_BUNDLE)]
+
+
+class _AckWire(_Wire):
+    k: Literal["ack"]
+    name: Text
+    tick_seq: Count
+
+
+class _Head(Struct, gc=False):
+    v: Any = None
+    k: Any = None
+
+
+_DECODER = {c: msgspec.msgpack.Decoder(c) for c in (_RefWire, _StateWire, _TickWire, _TicksWire, _AckWire, _Head)}
+_WIRE_NAME = {"vel": "v"}  # wire spelling -> message field, where they differ
+_AT = " - at `"
+_FIELD_ERRORS = {"Object missing required field": "missing field", "Object contains unknown field": "unexpected field"}
+
+
+def _decode(schema: type[T], payload: Any) -> T:
+    """``payload`` (at most MAX_PAYLOAD_BYTES of msgpack) decoded and checked against ``schema``."""
+    if type(payload) is not bytes and not isinstance(payload, bytearray | memoryview):
+        raise ProtocolError(f"must be bytes (got {type(payload).__name__})")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError(f"too large ({len(payload)} > {MAX_PAYLOAD_BYTES} bytes)")
+    try:
+        return _DECODER[schema].decode(payload)
+    except msgspec.ValidationError as e:
+        raise _named(str(e)) from None
+    except msgspec.DecodeError as e:
+        raise ProtocolError(f"not valid msgpack ({e})") from None
+
+
+def _named(error: str) -> ProtocolError:
+    """A msgspec validation error as a `ProtocolError` naming the field (``"Expected `int` >= 1 - at
+    `$.uav`"`` -> ``uav: Expected `int` >= 1``; a bad map key of ``need_refs`` is ``need_refs.key``)."""
+    reason, _, where = error.partition(_AT)
+    is_key = where.startswith("key` in `")
+    path = where.removeprefix("key` in `").removesuffix("`").removeprefix("$").removeprefix(".")
+    path = _WIRE_NAME.get(path, path)
+    for start, what in _FIELD_ERRORS.items():
+        if reason.startswith(start):  # "Object missing required field `step`"
+            name = reason[len(start):].strip(" `")[:MAX_STR]
+            return ProtocolError(what, f"{path}.{name}" if path else _WIRE_NAME.get(name, name))
+    reason = reason.replace("`bytes`", "msgpack bin")
+    if is_key:
+        return ProtocolError(reason, f"{path}.key" if path else "payload")
+    return ProtocolError(reason, path or "payload")
+
+
+def _f8(field: str, raw: bytes, *shape: int) -> np.ndarray:
+    """The decoded ``<f8`` array of ``shape`` in ``raw`` (a read-only view), finite within MAX_ABS."""
+    return _bounded(field, _bin(field, raw, _F8, *shape))
 
 
 class _Message:
@@ -517,24 +642,17 @@ def encode_reference(uav: Any, step: Any, seq: Any, u: Any, sender: Any = "cloud
 
 def decode_reference(payload: bytes, uav: int | None = None) -> Reference:
     """Decode a `Reference`; if ``uav`` is given, the message must be for that UAV."""
-    m = _unpack(payload, "ref", ("uav", "step", "seq", "u", "sender"), ("twin", "mac"))
-    twin = m.get("twin")
-    return Reference._from_checked(Reference._check(
-        uav=_expect_uav(m["uav"], uav),
-        step=m["step"],
-        seq=m["seq"],
-        u=_bin("u", m["u"], _F8, 3),
-        sender=m["sender"],
-        twin=None if twin is None else _bin("twin", twin, _F8, 6),
-        mac=m.get("mac"),
-    ))
+    w = _decode(_RefWire, payload)
+    _expect_uav(w.uav, uav)
+    return Reference._from_checked({
+        "uav": w.uav, "step": w.step, "seq": w.seq, "u": _f8("u", w.u, 3), "sender": w.sender,
+        "twin": None if w.twin is None else _f8("twin", w.twin, 6), "mac": w.mac,
+    })
 
 
-def _expect_uav(got: Any, expected: int | None) -> int:
-    got = _int("uav", got, 1, MAX_UAV)
+def _expect_uav(got: int, expected: int | None) -> None:
     if expected is not None and got != expected:
         raise ProtocolError(f"expected UAV {expected} (got {got})", "uav")
-    return got
 
 
 # --------------------------------------------------------------------------- StateBatch
@@ -612,47 +730,23 @@ class StateBatch(_Message):
         )
 
 
-_STATE_FIELDS = (
-    "uav",
-    "seq",
-    "step0",
-    "n",
-    "p",
-    "vel",
-    "u_hat",
-    "spikes",
-    "weight_updates",
-    "mode",
-    "ref_seq",
-    "rejected",
-)
-
-
 def decode_state(payload: bytes, uav: int | None = None) -> StateBatch:
     """Decode a `StateBatch`; if ``uav`` is given, the message must be from that UAV.
 
     On the wire the velocity ``v`` is spelled ``vel`` (``v`` is the schema version); errors name
     the dataclass field.
     """
-    m = _unpack(payload, "state", _STATE_FIELDS)
-    n = _int("n", m["n"], 1, MAX_BATCH)
-    spikes = _bin("spikes", m["spikes"], _I4, n)
+    w = _decode(_StateWire, payload)
+    _expect_uav(w.uav, uav)
+    n = w.n
+    spikes = _bin("spikes", w.spikes, _I4, n)
     if not _in_range(spikes, 0, _I4_MAX):
         raise ProtocolError("entries must be >= 0", "spikes")
-    return StateBatch._from_checked(StateBatch._check(
-        uav=_expect_uav(m["uav"], uav),
-        seq=m["seq"],
-        step0=m["step0"],
-        n=n,
-        p=_bin("p", m["p"], _F8, n + 1, 3),
-        v=_bin("v", m["vel"], _F8, n + 1, 3),
-        u_hat=_bin("u_hat", m["u_hat"], _F8, n, 3),
-        spikes=spikes,
-        weight_updates=m["weight_updates"],
-        mode=m["mode"],
-        ref_seq=m["ref_seq"],
-        rejected=m["rejected"],
-    ))
+    return StateBatch._from_checked({
+        "uav": w.uav, "seq": w.seq, "step0": w.step0, "n": n, "p": _f8("p", w.p, n + 1, 3),
+        "v": _f8("v", w.vel, n + 1, 3), "u_hat": _f8("u_hat", w.u_hat, n, 3), "spikes": spikes,
+        "weight_updates": w.weight_updates, "mode": w.mode, "ref_seq": w.ref_seq, "rejected": w.rejected,
+    })
 
 
 # --------------------------------------------------------------------------- Tick / Ack
@@ -747,24 +841,18 @@ class Tick(_Message):
         return _pack(self._map())
 
 
-_TICK_REQUIRED = ("seq", "step0", "n", "need_refs", "need_states", "stop")
-_TICK_OPTIONAL = ("active", "cloud_up", "cloud_epoch")
-
-
-def _tick_of(m: dict) -> Tick:
-    return Tick._from_checked(Tick._check(
-        seq=m["seq"], step0=m["step0"], n=m["n"], need_refs=m["need_refs"], need_states=m["need_states"],
-        stop=m["stop"], active=m.get("active", ()), cloud_up=m.get("cloud_up", True),
-        cloud_epoch=m.get("cloud_epoch", 0),
-    ))
+def _tick_of(w: _TickWire) -> Tick:
+    return Tick._from_checked({
+        "seq": w.seq, "step0": w.step0, "n": w.n, "need_refs": _need("need_refs", w.need_refs),
+        "need_states": _need("need_states", w.need_states), "stop": w.stop, "active": _uav_ids("active", w.active),
+        "cloud_up": w.cloud_up, "cloud_epoch": w.cloud_epoch,
+    })
 
 
 def decode_tick(payload: bytes) -> Tick:
     """Decode a `Tick`."""
-    return _tick_of(_unpack(payload, "tick", _TICK_REQUIRED, _TICK_OPTIONAL))
+    return _tick_of(_decode(_TickWire, payload))
 
-
-MAX_TICKS_PER_BUNDLE = 64
 
 
 @dataclass(frozen=True, eq=False)
@@ -818,26 +906,17 @@ def decode_ticks(payload: bytes) -> tuple[Tick, ...]:
 
 @lru_cache(maxsize=8)
 def _decode_ticks_memo(payload: bytes) -> tuple[Tick, ...]:
-    obj = _load(payload)  # unpacked once, whichever of the two kinds it is
-    if isinstance(obj, dict) and obj.get("k") == "ticks":
-        return _bundle_of(_check_map(obj, "ticks", ("ticks",))).ticks
-    return (_tick_of(_check_map(obj, "tick", _TICK_REQUIRED, _TICK_OPTIONAL)),)
+    try:
+        return decode_tick_bundle(payload).ticks
+    except ProtocolError as e:
+        if e.field != "k":
+            raise
+    return (decode_tick(payload),)  # not a bundle: then a single tick
 
 
 def decode_tick_bundle(payload: bytes) -> TickBundle:
     """Decode a `TickBundle`."""
-    return _bundle_of(_unpack(payload, "ticks", ("ticks",)))
-
-
-def _bundle_of(m: dict) -> TickBundle:
-    raw = m["ticks"]
-    if not isinstance(raw, list) or not 1 <= len(raw) <= MAX_TICKS_PER_BUNDLE:
-        raise ProtocolError(f"must be a list of 1..{MAX_TICKS_PER_BUNDLE} ticks", "ticks")
-    ticks = []
-    for i, t in enumerate(raw):
-        if not isinstance(t, dict):
-            raise ProtocolError("must be a tick map", f"ticks[{i}]")
-        ticks.append(_tick_of(_check_map(t, "tick", _TICK_REQUIRED, _TICK_OPTIONAL)))
+    ticks = [_tick_of(t) for t in _decode(_TicksWire, payload).ticks]
     return TickBundle._from_checked(TickBundle._check(ticks=ticks))
 
 
@@ -858,8 +937,8 @@ class Ack(_Message):
 
 def decode_ack(payload: bytes) -> Ack:
     """Decode an `Ack`."""
-    m = _unpack(payload, "ack", ("name", "tick_seq"))
-    return Ack._from_checked(Ack._check(name=m["name"], tick_seq=m["tick_seq"]))
+    w = _decode(_AckWire, payload)
+    return Ack._from_checked({"name": w.name, "tick_seq": w.tick_seq})
 
 
 Message = Reference | StateBatch | Tick | TickBundle | Ack
@@ -875,28 +954,25 @@ _DECODERS: dict[str, Callable[[bytes], Any]] = {
 def peek_kind(payload: bytes) -> str | None:
     """The ``k`` field of a payload if it is a v1 msgpack map with a known kind, else None."""
     try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except Exception:
+        head = _decode(_Head, payload)
+    except ProtocolError:
         return None
-    if not isinstance(obj, dict) or obj.get("v") != SCHEMA_VERSION:
-        return None
-    k = obj.get("k")
-    return k if isinstance(k, str) and k in _DECODERS else None
+    ok = type(head.v) is int and head.v == SCHEMA_VERSION and isinstance(head.k, str) and head.k in _DECODERS
+    return head.k if ok else None
 
 
 def decode_any(payload: bytes) -> Message:
     """Decode any message by its ``k`` field."""
-    kind = peek_kind(payload) if isinstance(payload, bytes) and len(payload) <= MAX_PAYLOAD_BYTES else None
-    if kind is None:
-        _unpack(payload, "?", ())  # raises with the precise reason
-        raise ProtocolError("unknown message kind", "k")  # pragma: no cover
-    return _DECODERS[kind](payload)
+    head = _decode(_Head, payload)
+    if type(head.v) is not int or head.v != SCHEMA_VERSION:
+        raise ProtocolError(f"unsupported schema version {head.v!r:.{MAX_STR}} (expected {SCHEMA_VERSION})", "v")
+    if not isinstance(head.k, str) or head.k not in _DECODERS:
+        raise ProtocolError(f"unknown message kind {head.k!r:.{MAX_STR}}", "k")
+    return _DECODERS[head.k](payload)
 
 
 # --------------------------------------------------------------------------- counting
 
-
-T = TypeVar("T")
 
 
 class DecodeStats:
