@@ -395,9 +395,12 @@ def _field_sets(required: tuple[str, ...], optional: tuple[str, ...]) -> tuple[f
     return needed, needed | frozenset(optional)
 
 
+_ENCODER = msgspec.msgpack.Encoder()
+
+
 def _pack(obj: dict) -> bytes:
     """Standard msgpack, the bytes of ``msgpack.packb(obj, use_bin_type=True)`` (tests/test_wire_bytes.py)."""
-    return msgspec.msgpack.encode(obj)
+    return _ENCODER.encode(obj)
 
 
 # --------------------------------------------------------------------------- wire schemas
