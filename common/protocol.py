@@ -277,14 +277,17 @@ def _check_floats(field: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarr
     return a
 
 
-def _bounded(field: str, a: np.ndarray) -> np.ndarray:
-    """``a`` if every entry is finite with |x| <= MAX_ABS (NaN fails every comparison)."""
+def _within(a: np.ndarray) -> bool:
+    """Whether every entry is finite with |x| <= MAX_ABS (NaN fails every comparison)."""
     if a.size <= _SMALL:
         xs = a.ravel().tolist()  # sum(|x|) <= MAX_ABS / 2 bounds every |x| whatever the rounding
-        ok = sum(map(abs, xs)) <= MAX_ABS / 2 or all(-MAX_ABS <= x <= MAX_ABS for x in xs)
-    else:
-        ok = bool(a.max() <= MAX_ABS) and bool(a.min() >= -MAX_ABS)
-    if not ok:
+        return sum(map(abs, xs)) <= MAX_ABS / 2 or all(-MAX_ABS <= x <= MAX_ABS for x in xs)
+    return bool(a.max() <= MAX_ABS) and bool(a.min() >= -MAX_ABS)
+
+
+def _bounded(field: str, a: np.ndarray) -> np.ndarray:
+    """``a`` if `_within`, else a `ProtocolError` saying why."""
+    if not _within(a):
         if not np.isfinite(a).all():
             raise ProtocolError("non-finite value (NaN or inf)", field)
         raise ProtocolError(f"|value| exceeds {MAX_ABS:g}", field)
@@ -745,9 +748,13 @@ def decode_state(payload: bytes, uav: int | None = None) -> StateBatch:
     spikes = _bin("spikes", w.spikes, _I4, n)
     if not _in_range(spikes, 0, _I4_MAX):
         raise ProtocolError("entries must be >= 0", "spikes")
+    arrays = {f: _bin(f, raw, _F8, rows, 3) for f, raw, rows in (("p", w.p, n + 1), ("v", w.vel, n + 1),
+                                                                  ("u_hat", w.u_hat, n))}
+    if not _within(np.frombuffer(w.p + w.vel + w.u_hat, _F8)):  # one check for all three; then name the bad one
+        for f, a in arrays.items():
+            _bounded(f, a)
     return StateBatch._from_checked({
-        "uav": w.uav, "seq": w.seq, "step0": w.step0, "n": n, "p": _f8("p", w.p, n + 1, 3),
-        "v": _f8("v", w.vel, n + 1, 3), "u_hat": _f8("u_hat", w.u_hat, n, 3), "spikes": spikes,
+        "uav": w.uav, "seq": w.seq, "step0": w.step0, "n": n, **arrays, "spikes": spikes,
         "weight_updates": w.weight_updates, "mode": w.mode, "ref_seq": w.ref_seq, "rejected": w.rejected,
     })
 
@@ -845,11 +852,22 @@ class Tick(_Message):
 
 
 def _tick_of(w: _TickWire) -> Tick:
+    ids = w.active
     return Tick._from_checked({
-        "seq": w.seq, "step0": w.step0, "n": w.n, "need_refs": _need("need_refs", w.need_refs),
-        "need_states": _need("need_states", w.need_states), "stop": w.stop, "active": _uav_ids("active", w.active),
-        "cloud_up": w.cloud_up, "cloud_epoch": w.cloud_epoch,
+        "seq": w.seq, "step0": w.step0, "n": w.n, "need_refs": _decoded_need("need_refs", w.need_refs),
+        "need_states": _decoded_need("need_states", w.need_states), "stop": w.stop,
+        "active": tuple(ids) if ids == sorted(set(ids)) else tuple(sorted(set(ids))), "cloud_up": w.cloud_up,
+        "cloud_epoch": w.cloud_epoch,
     })
+
+
+def _decoded_need(field: str, d: dict[int, int]) -> Mapping[int, int]:
+    """`_need` of a decoded map, whose keys and values the schema made plain ints: bounds and order
+    checked by builtins; a bad entry goes to `_need`, which names it."""
+    if d and not (min(d) >= 1 and max(d) <= MAX_UAV and min(d.values()) >= -1 and max(d.values()) <= MAX_INT):
+        return _need(field, d)  # raises
+    keys = list(d)
+    return MappingProxyType(d if keys == sorted(keys) else dict(sorted(d.items())))
 
 
 def decode_tick(payload: bytes) -> Tick:
