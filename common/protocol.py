@@ -36,7 +36,6 @@ from functools import lru_cache
 from types import MappingProxyType
 from typing import Annotated, Any, Literal, Self, TypeVar
 
-import msgpack
 import msgspec
 import numpy as np
 from msgspec import Meta, Struct
@@ -354,16 +353,7 @@ def _unpack(payload: Any, kind: str, required: tuple[str, ...], optional: tuple[
 
 def _load(payload: Any) -> Any:
     """msgpack-decode a payload of at most ``MAX_PAYLOAD_BYTES`` (any object; not yet checked)."""
-    if type(payload) is not bytes and isinstance(payload, bytearray | memoryview):
-        payload = bytes(payload)
-    if not isinstance(payload, bytes):
-        raise ProtocolError(f"must be bytes (got {type(payload).__name__})")
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise ProtocolError(f"too large ({len(payload)} > {MAX_PAYLOAD_BYTES} bytes)")
-    try:
-        return msgpack.unpackb(payload, raw=False, strict_map_key=False, use_list=True)
-    except Exception as e:  # msgpack raises many types (ExtraData, FormatError, TypeError, ...)
-        raise ProtocolError(f"not valid msgpack ({type(e).__name__})") from None
+    return _decode(Any, payload)
 
 
 def _check_map(obj: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
@@ -475,7 +465,7 @@ class _Head(Struct, gc=False):
     k: Any = None
 
 
-_DECODER = {c: msgspec.msgpack.Decoder(c) for c in (_RefWire, _StateWire, _TickWire, _TicksWire, _AckWire, _Head)}
+_DECODER = {c: msgspec.msgpack.Decoder(c) for c in (_RefWire, _StateWire, _TickWire, _TicksWire, _AckWire, _Head, Any)}
 _WIRE_NAME = {"vel": "v"}  # wire spelling -> message field, where they differ
 _AT = " - at `"
 _FIELD_ERRORS = {"Object missing required field": "missing field", "Object contains unknown field": "unexpected field"}
@@ -491,7 +481,7 @@ def _decode(schema: type[T], payload: Any) -> T:
         return _DECODER[schema].decode(payload)
     except msgspec.ValidationError as e:
         raise _named(str(e)) from None
-    except msgspec.DecodeError as e:
+    except (msgspec.DecodeError, RecursionError) as e:  # (RecursionError: nested too deep)
         raise ProtocolError(f"not valid msgpack ({e})") from None
 
 

@@ -95,3 +95,12 @@ def test_ints_are_exact_and_bounded() -> None:
         _raises("step", P.decode_reference, _pack({**REF, "step": bad}))
     assert P.decode_reference(_pack({**REF, "step": P.MAX_INT})).step == P.MAX_INT
     assert type(P.decode_reference(_pack({**REF, "step": np.uint64(7).item()})).step) is int
+
+
+def test_deeply_nested_values_are_refused_not_raised() -> None:
+    deep = b"\x91" * 200_000 + b"\x01"  # an array in an array in ... (more levels than the stack allows)
+    for payload in (deep, b"\x82\xa1v" + deep + b"\xa1k\xa3ref", b"\x82\xa1v\x01\xa1k" + deep):
+        for decoder in (P.decode_any, P.decode_reference, P.decode_ticks, P.decode_ack, P._load):
+            with pytest.raises(ProtocolError):
+                decoder(payload)
+        assert P.peek_kind(payload) is None
