@@ -238,21 +238,12 @@ def _str(field: str, x: Any, allowed: tuple[str, ...] | None = None) -> str:
 def _floats(field: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
     """A read-only ``<f8`` array of ``shape`` that nothing else can change (a copy, or a decoded
     view of immutable payload bytes), with finite entries, |x| <= MAX_ABS."""
-    if type(x) is np.ndarray and x.dtype == _F8 and x.shape == shape and x.size <= _SMALL:
-        # fast path (the common case): a small array whose sum(|x|) is at most MAX_ABS / 2, which bounds
-        # every |x| whatever the rounding and fails for NaN and inf; else the precise checks below
-        kept = _views_bytes(x)
-        a = x if kept else x.copy()
-        if sum(map(abs, a.ravel().tolist())) <= MAX_ABS / 2:
-            if not kept:
-                a.setflags(write=False)
-            return a
     if type(x) is np.ndarray and x.dtype == _F8 and _views_bytes(x):
         return _check_floats(field, x, shape)  # decoded: a view of the immutable payload, no copy needed
     if isinstance(x, bytes | bytearray | memoryview | str):
         raise ProtocolError("must be an array of numbers, not bytes/str", field)
     try:
-        a = np.array(x, dtype=_F8)
+        a = np.array(x, dtype=_F8)  # a copy: nothing else can change it
     except (TypeError, ValueError, OverflowError) as e:
         raise ProtocolError(f"not a numeric array ({e})", field) from None
     return _check_floats(field, a, shape)
