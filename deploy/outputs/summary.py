@@ -3,8 +3,10 @@ per-UAV summary table, and (optionally) report.md with its plots."""
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.markup import escape
@@ -46,6 +48,24 @@ def print_summary(report: dict, title: str) -> None:
     )
 
 
+def version() -> str:
+    """The installed package's version (``unknown`` when run from a source tree without metadata)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("neurotwin")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def run_info(wall: float, timings: dict[str, Any]) -> dict[str, Any]:
+    """The ``run`` section of report.json: the wall-clock time of step 0 (now minus the run's wall time
+    plus its start-up), the command line and the version; a flight log's header."""
+    setup = float(timings.get("startup_s", timings.get("setup_s", 0.0)) or 0.0)
+    return {"started_unix": time.time() - wall + setup, "command": list(sys.argv), "version": version()}
+
+
 def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, quiet: bool,
                run_dir: Path | None = None, make_report: bool = False, exit_on_violation: bool = True) -> dict:
     """Build ``report.json`` from a sim or fleet result, write the run folder, print the summary;
@@ -62,7 +82,8 @@ def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, q
                           weight_updates=result.weight_updates, snn_ops=result.snn_ops,
                           ann_ops_per_step=result.ann_ops_per_step, ref_msgs=c.ref_msgs, ref_bytes=c.ref_bytes,
                           state_msgs=c.state_msgs, state_bytes=c.state_bytes, baseline_ref_bytes=ref_b,
-                          baseline_state_bytes=state_b, extra={"timings": dict(result.timings)})
+                          baseline_state_bytes=state_b, extra={"timings": dict(result.timings),
+                                                               "run": run_info(wall, result.timings)})
     run_dir = run_dir or new_run_dir(out, sc, mode)
     report["timings"]["report_s"] = time.perf_counter() - t_rep
     path = write_run(run_dir, sc, result.record, result.raster, report)
