@@ -56,6 +56,10 @@ def fleet_up(
                                                "other as Zenoh peers on loopback (stepping ~10 % faster); the router "
                                                "then only introduces them, and a router fault no longer cuts the "
                                                "control link. Embedded router only.")] = False,
+    view: Annotated[bool, typer.Option("--view", help="Also serve the fleet live to Foxglove (`neurotwin view`) "
+                                       "on 127.0.0.1:--view-port; subscribe-only, the numbers stay the same.")] = False,
+    view_port: Annotated[int, typer.Option("--view-port", min=1, max=65535,
+                                           help="Port of the live view's Foxglove WebSocket server.")] = 8765,
 ) -> None:
     """Start a router (unless --connect), the cloud and one edge process per UAV, and fly the scenario.
 
@@ -73,14 +77,26 @@ def fleet_up(
         fail(str(exc))
     if direct_links and connect:
         fail("--direct-links needs the embedded router (its peers listen on loopback): drop --connect")
+    if view:
+        from deploy.cli.view import port_free
+
+        if not port_free(view_port):
+            fail(f"port {view_port} on 127.0.0.1 is taken: choose another with --view-port")
+        try:
+            import foxglove  # noqa: F401
+        except ImportError:
+            fail("the live view needs the Foxglove SDK: pip install 'neurotwin[view]'")
     run_dir = new_run_dir(out, sc, "fleet")
     t0 = time.perf_counter()
     try:
         options = {"connect": connect, "fleet": fleet, "log_level": log_level, "realtime": realtime, "speed": speed,
-                   "agents_per_process": agents_per_process, "fork_services": fork, "direct_links": direct_links}
+                   "agents_per_process": agents_per_process, "fork_services": fork, "direct_links": direct_links,
+                   "view_port": view_port if view else None}
         if quiet:
             result = run_fleet(sc, run_dir, **options)
         else:
+            if view:
+                console.print(f"view: ws://127.0.0.1:{view_port} (Foxglove: Open connection > Foxglove WebSocket)")
             with progress_bar("fleet") as progress:
                 task = progress.add_task(sc.name, total=sc.steps, info="starting services")
                 last = [0.0]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import typer
 
-from deploy.cli import outputs, services, sim, tools
+from deploy.cli import outputs, services, sim, tools, view
 from deploy.cli.chaos import chaos_app
 from deploy.cli.fleet import fleet_app
 from deploy.cli.scenarios import scenarios_app
@@ -25,6 +25,7 @@ app.command("cloud")(services.cloud)
 app.command("edge")(services.edge)
 app.command("report")(outputs.report_cmd)
 app.command("export")(outputs.export_cmd)
+app.command("view")(view.view)
 app.command("sweep")(tools.sweep_cmd)
 app.command("bench")(tools.bench)
 app.add_typer(chaos_app, name="chaos")

@@ -361,6 +361,25 @@ class FleetRecorder:
             s.undeclare()
 
 
+def wait_listening(procs: ProcessGroup, name: str, port: int, timeout_s: float) -> None:
+    """Wait until process ``name`` accepts TCP connections on loopback ``port``; `FleetError` if it
+    exits first or the timeout passes."""
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    p = procs.get(name)
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.5)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        if p is not None and p.popen.poll() is not None:
+            raise FleetError(f"process {name} exited with status {p.popen.returncode}:\n{p.tail()}")
+        if time.monotonic() > deadline:
+            raise FleetError(f"timed out after {timeout_s:g} s waiting for {name} to listen on port {port}")
+        time.sleep(0.1)
+
+
 def python_argv(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
 
@@ -416,6 +435,7 @@ def run_fleet(
     agents_per_process: int = 1,
     fork_services: bool = True,
     direct_links: bool = False,
+    view_port: int | None = None,
 ) -> SimResult:
     """Launch and run the whole fleet; returns the same result type as `deploy.launcher.sim.run_sim`.
 
@@ -423,7 +443,10 @@ def run_fleet(
     (`deploy.launcher.zygote`: the same processes, each its own, without ~0.25 s of imports each); False
     starts every one as a fresh interpreter. ``direct_links`` (embedded router only): the cloud and
     edges are Zenoh peers on loopback, linked straight to each other (`zenoh_peer_config`): the
-    control link skips the router, so a router fault no longer cuts it.
+    control link skips the router, so a router fault no longer cuts it. ``view_port``: also start the
+    live view (`neurotwin view`, a subscribe-only Zenoh client at lower CPU priority) serving the
+    Foxglove WebSocket protocol on that loopback port; the clock starts once it listens. Its death
+    after that does not stop the fleet.
 
     ``process_faults`` (`chaos.experiment.ProcessFault`: ``kill`` = SIGKILL, ``pause`` = SIGSTOP,
     ``resume`` = SIGCONT, ``restart`` = kill if running and start again) are applied as the run
@@ -488,12 +511,19 @@ def run_fleet(
             procs.start(name, argv[name])
             for uav in group:
                 hosts[f"edge:{uav}"] = name
+        if view_port is not None:
+            argv["viewer"] = python_argv("deploy.cli.main", "view", "--connect", endpoint, "--fleet", fleet,
+                                         "--port", str(view_port), "--scenario-file", str(scenario_path),
+                                         "--stats", str(run_dir / "view_stats.json"), "--nice", "10")
+            procs.start("viewer", argv["viewer"]).planned_exit = True
         transport = ZenohTransport.connect([endpoint], lease_ms=lease_ms)
         recorder = FleetRecorder(transport, scenario, fleet)
         procs.recorder = recorder
         wanted = {protocol.cloud_alive_key(fleet)} | {protocol.uav_alive_key(fleet, u) for u in ids}
         rec = recorder
         recorder.wait(lambda: wanted <= rec.alive, START_TIMEOUT_S, procs, "every service's liveliness token")
+        if view_port is not None:
+            wait_listening(procs, "viewer", view_port, START_TIMEOUT_S)
         t_start = time.perf_counter() - t0
 
         t1 = time.perf_counter()

@@ -1,0 +1,175 @@
+"""The live view's core: the fleet's recorder streams in, the export's Foxglove messages out (pure).
+
+`LiveFlight` takes decoded wire messages -- an edge's flight-log chunk (`common.harness.EdgeLog`),
+the cloud's record (`common.harness.CloudRecord`), a chaos command, a fate note, a liveliness
+change -- and returns the messages of `deploy.outputs.channels` they complete, as
+``(topic, log time ns, message)``. The same topics and schemas as `deploy.outputs.export`:
+
+- an edge chunk gives that UAV's ``edge_pose`` and ``spikes`` of its steps (live, spike counts
+  only: the neurons that fired reach the launcher at the end of the run);
+- a cloud record gives every UAV's ``twin_pose``, ``/fleet/twin_poses`` and the formation scene;
+- ``control`` (u with u_hat) and ``/fleet/edge_poses`` (with the trajectory lines) need both
+  sides: a step is sent once every UAV's part is in, or -- for a UAV that is down -- once the
+  newest data is ``horizon`` steps past it, with what arrived;
+- faults, as they happen: chaos commands, fate notes and liveliness changes as foxglove.Log lines.
+
+Memory is bounded: pending steps are dropped (counted) once they fall ``horizon`` behind.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from deploy.outputs import channels as C
+
+Out = list[tuple[str, int, dict[str, Any]]]
+
+
+class LiveFlight:
+    """Assembles the Foxglove messages of a running fleet from its recorder streams."""
+
+    def __init__(self, n: int, dt: float, start_ns: int, scenario: Any = None, scene_every: int = 50,
+                 trail: int = 200, horizon: int = 1000):
+        self.n, self.dt, self.start_ns, self.scenario = n, dt, start_ns, scenario
+        self.scene_every, self.horizon = scene_every, horizon
+        self.ids = range(1, n + 1)
+        self.trails: dict[int, deque] = {i: deque(maxlen=trail) for i in self.ids}
+        self.u: dict[int, np.ndarray] = {}  # step -> (n, 3) the cloud's u (NaN: not in yet)
+        self.sent: dict[int, np.ndarray] = {}
+        self.edge: dict[int, dict[str, np.ndarray]] = {}  # step -> u_hat (n, 3), mode (n,)
+        self.state: dict[int, np.ndarray] = {}  # state index -> (n, 6) edge p, v
+        self.newest = -1  # newest step any stream has reached
+        self.dropped = 0  # pending steps given up (their other side never came)
+        self.latest: dict[str, tuple[int, dict[str, Any]]] = {}  # topic -> last message, for a late viewer
+
+    def ns(self, step: int) -> int:
+        return C.step_ns(self.start_ns, step, self.dt)
+
+    def static(self, topic: str | None = None) -> Out:
+        """What a late viewer of ``topic`` (None: both) gets: on ``/scene`` the static scene (obstacles,
+        walls) and the newest formation, on ``/fleet/tracks`` the newest tracks."""
+        out: Out = []
+        if self.scenario is not None and topic in (None, C.SCENE):
+            out.append((C.SCENE, self.start_ns, C.static_scene(self.start_ns, self.scenario)))
+        for t in (C.SCENE, C.TRACKS):
+            if topic in (None, t) and t in self.latest:
+                out.append((t, *self.latest[t]))
+        return out
+
+    # ------------------------------------------------------------------ streams
+
+    def on_edge_log(self, chunk: Any) -> Out:
+        b = chunk.batch
+        i, k0 = b.uav - 1, b.step0
+        if not 1 <= b.uav <= self.n:
+            return []
+        out: Out = []
+        first = 0 if k0 == 0 else 1  # row 0 repeats the previous chunk's last state
+        for j in range(first, b.n + 1):
+            k = k0 + j
+            out.append((C.uav_topic(b.uav, "edge_pose"), self.ns(k), C.pose_msg(self.ns(k), b.p[j], b.v[j])))
+            row = self.state.setdefault(k, np.full((self.n, 6), np.nan))
+            row[i, :3], row[i, 3:] = b.p[j], b.v[j]
+        for j in range(b.n):
+            k = k0 + j
+            out.append((C.uav_topic(b.uav, "spikes"), self.ns(k),
+                        C.spikes_msg(self.ns(k), k, b.uav, b.spikes[j], [])))
+            e = self.edge.setdefault(k, {"u_hat": np.full((self.n, 3), np.nan), "mode": np.full(self.n, -1)})
+            e["u_hat"][i], e["mode"][i] = b.u_hat[j], chunk.modes[j]
+        self.newest = max(self.newest, k0 + b.n)
+        return out + self._complete(range(k0, k0 + b.n + 1))
+
+    def on_cloud_record(self, c: Any) -> Out:
+        if c.uavs != self.n:
+            return []
+        out: Out = []
+        first = 0 if c.step0 == 0 else 1
+        for j in range(first, c.n + 1):
+            k, ns = c.step0 + j, self.ns(c.step0 + j)
+            for i in self.ids:
+                out.append((C.uav_topic(i, "twin_pose"), ns, C.pose_msg(ns, c.twin_p[j, i - 1], c.twin_v[j, i - 1])))
+            out.append((C.FLEET_TWIN, ns, C.poses_msg(ns, c.twin_p[j], c.twin_v[j])))
+        for j in range(c.n):
+            k, ns = c.step0 + j, self.ns(c.step0 + j)
+            self.u[k], self.sent[k] = np.asarray(c.u[j]), np.asarray(c.sent[j], bool)
+            if k % self.scene_every == 0:
+                msg = C.formation_scene(ns, k * self.dt, c.targets[j], self.scenario)
+                self.latest[C.SCENE] = (ns, msg)
+                out.append((C.SCENE, ns, msg))
+        self.newest = max(self.newest, c.step0 + c.n)
+        return out + self._complete(range(c.step0, c.step0 + c.n + 1))
+
+    def _complete(self, steps: Iterable[int]) -> Out:
+        """Messages of the steps that now have both sides, then of those left ``horizon`` behind."""
+        out: Out = []
+        for k in steps:
+            out += self._control(k, force=False) + self._fleet_edge(k, force=False)
+        stale = self.newest - self.horizon
+        for k in sorted(x for x in set(self.edge) | set(self.u) if x < stale):
+            out += self._control(k, force=True)
+        for k in sorted(x for x in self.state if x < stale):
+            out += self._fleet_edge(k, force=True)
+        return out
+
+    def _control(self, k: int, force: bool) -> Out:
+        e, u = self.edge.get(k), self.u.get(k)
+        if e is None or u is None:
+            if force:  # one side never came (a UAV or the cloud was down): nothing to compare
+                self.edge.pop(k, None), self.u.pop(k, None), self.sent.pop(k, None)
+                self.dropped += 1
+            return []
+        have = e["mode"] >= 0
+        if not (force or have.all()):
+            return []
+        out: Out = []
+        ns = self.ns(k)
+        for i in self.ids:
+            if have[i - 1]:
+                out.append((C.uav_topic(i, "control"), ns, C.control_msg(ns, k, i, u[i - 1], e["u_hat"][i - 1],
+                                                                        self.sent[k][i - 1], e["mode"][i - 1])))
+        del self.edge[k], self.u[k], self.sent[k]
+        return out
+
+    def _fleet_edge(self, k: int, force: bool) -> Out:
+        row = self.state.get(k)
+        if row is None or not (force or np.isfinite(row[:, 0]).all()):
+            return []
+        del self.state[k]
+        ns = self.ns(k)
+        out: Out = [(C.FLEET_EDGE, ns, C.poses_msg(ns, row[:, :3], row[:, 3:]))]
+        for i in self.ids:
+            self.trails[i].append(row[i - 1, :3])
+        if k % self.scene_every == 0:
+            msg = C.tracks_scene(ns, self.trails)
+            self.latest[C.TRACKS] = (ns, msg)
+            out.append((C.TRACKS, ns, msg))
+        return out
+
+    # ------------------------------------------------------------------ faults
+
+    def _fault(self, level: int, text: str, step: int | None = None) -> Out:
+        ns = self.ns(max(self.newest, 0) if step is None else step)
+        return [(C.FAULTS, ns, C.log_msg(ns, level, text))]
+
+    def on_chaos_command(self, cmd: Any) -> Out:
+        when = "now" if cmd.from_step < 0 else f"from {cmd.units[:-1]} {cmd.from_step}"
+        roles = ",".join(cmd.roles) or "every link"
+        if cmd.op == "inject":
+            f = dict(cmd.fault or {})
+            what = f.get("kind", "fault")
+            target = f.get("target", f.get("link", ""))
+            text = " ".join(str(x) for x in ("inject", what, target, f"(id {cmd.id})", when, "on", roles) if x != "")
+            return self._fault(C.LOG_WARNING, text)
+        return self._fault(C.LOG_INFO, f"clear {','.join(cmd.ids) or 'every fault'} (id {cmd.id}) {when} on {roles}")
+
+    def on_fate(self, note: Any) -> Out:
+        tail = f", comes at step {note.release_step}" if note.fate == "delayed" else ""
+        return self._fault(C.LOG_WARNING, f"{note.kind} of UAV {note.uav} seq {note.seq} (step {note.step}) "
+                                          f"{note.fate}{tail}", step=note.step)
+
+    def on_alive(self, who: str, alive: bool) -> Out:
+        return self._fault(C.LOG_INFO if alive else C.LOG_WARNING, f"{who} {'up' if alive else 'gone'}")
