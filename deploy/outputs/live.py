@@ -9,11 +9,11 @@ change -- and returns the messages of `deploy.outputs.channels` they complete, a
   only: the neurons that fired reach the launcher at the end of the run);
 - a cloud record gives every UAV's ``twin_pose``, ``/fleet/twin_poses`` and the formation scene;
 - ``control`` (u with u_hat) and ``/fleet/edge_poses`` (with the trajectory lines) need both
-  sides: a step is sent once every UAV's part is in, or -- for a UAV that is down -- once the
-  newest data is ``horizon`` steps past it, with what arrived;
+  sides: a step is sent once every UAV's part is in, or -- for a UAV (or the cloud) that is down --
+  once the data is ``horizon`` steps past it, with what arrived (`LiveFlight._complete`);
 - faults, as they happen: chaos commands, fate notes and liveliness changes as foxglove.Log lines.
 
-Memory is bounded: pending steps are dropped (counted) once they fall ``horizon`` behind.
+Memory is bounded: pending steps are sent or dropped (counted) once they fall that far behind.
 """
 
 from __future__ import annotations
@@ -42,8 +42,9 @@ class LiveFlight:
         self.sent: dict[int, np.ndarray] = {}
         self.edge: dict[int, dict[str, np.ndarray]] = {}  # step -> u_hat (n, 3), mode (n,)
         self.state: dict[int, np.ndarray] = {}  # state index -> (n, 6) edge p, v
-        self.newest = -1  # newest step any stream has reached
+        self.newest_edge = self.newest_cloud = -1  # newest step the edges / the cloud have reached
         self.dropped = 0  # pending steps given up (their other side never came)
+        self.closed_state = self.closed_control = 0  # steps below were sent or given up: later parts dropped
         self.latest: dict[str, tuple[int, dict[str, Any]]] = {}  # topic -> last message, for a late viewer
 
     def ns(self, step: int) -> int:
@@ -72,15 +73,19 @@ class LiveFlight:
         for j in range(first, b.n + 1):
             k = k0 + j
             out.append((C.uav_topic(b.uav, "edge_pose"), self.ns(k), C.pose_msg(self.ns(k), b.p[j], b.v[j])))
+            if k < self.closed_state:
+                continue
             row = self.state.setdefault(k, np.full((self.n, 6), np.nan))
             row[i, :3], row[i, 3:] = b.p[j], b.v[j]
         for j in range(b.n):
             k = k0 + j
             out.append((C.uav_topic(b.uav, "spikes"), self.ns(k),
                         C.spikes_msg(self.ns(k), k, b.uav, b.spikes[j], [])))
+            if k < self.closed_control:
+                continue
             e = self.edge.setdefault(k, {"u_hat": np.full((self.n, 3), np.nan), "mode": np.full(self.n, -1)})
             e["u_hat"][i], e["mode"][i] = b.u_hat[j], chunk.modes[j]
-        self.newest = max(self.newest, k0 + b.n)
+        self.newest_edge = max(self.newest_edge, k0 + b.n)
         return out + self._complete(range(k0, k0 + b.n + 1))
 
     def on_cloud_record(self, c: Any) -> Out:
@@ -95,23 +100,29 @@ class LiveFlight:
             out.append((C.FLEET_TWIN, ns, C.poses_msg(ns, c.twin_p[j], c.twin_v[j])))
         for j in range(c.n):
             k, ns = c.step0 + j, self.ns(c.step0 + j)
-            self.u[k], self.sent[k] = np.asarray(c.u[j]), np.asarray(c.sent[j], bool)
+            if k >= self.closed_control:
+                self.u[k], self.sent[k] = np.asarray(c.u[j]), np.asarray(c.sent[j], bool)
             if k % self.scene_every == 0:
                 msg = C.formation_scene(ns, k * self.dt, c.targets[j], self.scenario)
                 self.latest[C.SCENE] = (ns, msg)
                 out.append((C.SCENE, ns, msg))
-        self.newest = max(self.newest, c.step0 + c.n)
+        self.newest_cloud = max(self.newest_cloud, c.step0 + c.n)
         return out + self._complete(range(c.step0, c.step0 + c.n + 1))
 
     def _complete(self, steps: Iterable[int]) -> Out:
-        """Messages of the steps that now have both sides, then of those left ``horizon`` behind."""
+        """Messages of the steps that now have every part, then of those given up: a fleet pose once the
+        edges are ``horizon`` steps past it; a control once both the edges and the cloud are (or either
+        is ``4 * horizon`` past it: the other side is down)."""
         out: Out = []
         for k in steps:
             out += self._control(k, force=False) + self._fleet_edge(k, force=False)
-        stale = self.newest - self.horizon
-        for k in sorted(x for x in set(self.edge) | set(self.u) if x < stale):
+        h = self.horizon
+        self.closed_state = max(self.closed_state, self.newest_edge - h)
+        self.closed_control = max(self.closed_control, min(self.newest_edge, self.newest_cloud) - h,
+                                  max(self.newest_edge, self.newest_cloud) - 4 * h)
+        for k in sorted(x for x in set(self.edge) | set(self.u) if x < self.closed_control):
             out += self._control(k, force=True)
-        for k in sorted(x for x in self.state if x < stale):
+        for k in sorted(x for x in self.state if x < self.closed_state):
             out += self._fleet_edge(k, force=True)
         return out
 
@@ -152,7 +163,7 @@ class LiveFlight:
     # ------------------------------------------------------------------ faults
 
     def _fault(self, level: int, text: str, step: int | None = None) -> Out:
-        ns = self.ns(max(self.newest, 0) if step is None else step)
+        ns = self.ns(max(self.newest_edge, self.newest_cloud, 0) if step is None else step)
         return [(C.FAULTS, ns, C.log_msg(ns, level, text))]
 
     def on_chaos_command(self, cmd: Any) -> Out:
