@@ -22,12 +22,21 @@ class FoxgloveClient:
         self.channels: dict[int, dict[str, Any]] = {}  # channel id -> advertised channel
         self.subs: dict[int, int] = {}  # subscription id -> channel id
         self.next_sub = 1
+        self.closed = False  # the server closed the connection
 
     def _read(self, timeout_s: float) -> tuple[str, Any] | None:
         self.ws.settimeout(timeout_s)
+        if self.closed:
+            return None
         try:
             opcode, data = self.ws.recv_data()
         except websocket.WebSocketTimeoutException:
+            return None
+        except (websocket.WebSocketConnectionClosedException, OSError):
+            self.closed = True
+            return None
+        if opcode == websocket.ABNF.OPCODE_CLOSE:
+            self.closed = True
             return None
         if opcode == websocket.ABNF.OPCODE_TEXT:
             msg = json.loads(data)
@@ -65,9 +74,9 @@ class FoxgloveClient:
         """Up to ``want`` messageData frames as (topic, log time ns, payload), within ``timeout_s``."""
         out = []
         deadline = time.monotonic() + timeout_s
-        while len(out) < want and time.monotonic() < deadline:
+        while len(out) < want and time.monotonic() < deadline and not self.closed:
             got = self._read(max(0.05, deadline - time.monotonic()))
-            if got is None or got[0] != "binary" or got[1][0] != 1:
+            if got is None or got[0] != "binary" or not got[1] or got[1][0] != 1:
                 continue
             data = got[1]
             sid, log_time = struct.unpack_from("<IQ", data, 1)
