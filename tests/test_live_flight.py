@@ -128,3 +128,21 @@ def test_faults_as_log_lines(run):
     (_, ns, m), = live.on_fate(note)
     assert ns == C.step_ns(0, 40, 0.01) and m["message"] == "ref of UAV 2 seq 7 (step 40) delayed, comes at step 55"
     assert "UAV 4 gone" in live.on_alive("UAV 4", False)[0][2]["message"]
+
+
+def test_stride_and_unwatched_topics(run):
+    """Every stride-th step of the per-step channels; topics nobody watches are not built at all."""
+    rec = run.record
+    watched = {"/uav/1/control", "/uav/1/edge_pose", C.FLEET_EDGE, C.TRACKS}
+    live = LiveFlight(rec.n, rec.dt, 0, run.scenario, scene_every=50, stride=10, wanted=watched.__contains__)
+    got = []
+    for c in cloud_chunks(rec):
+        got += live.on_cloud_record(c)
+    for j in range(len(list(cloud_chunks(rec)))):
+        for u in range(1, rec.n + 1):
+            got += live.on_edge_log(list(edge_chunks(rec, u))[j])
+    topics = by_topic(got)
+    assert set(topics) == {"/uav/1/control", "/uav/1/edge_pose", C.FLEET_EDGE, C.TRACKS, C.SCENE}
+    assert [json.loads(m)["step"] for _, m in topics["/uav/1/control"]] == list(range(0, STEPS, 10))
+    assert len(topics["/uav/1/edge_pose"]) == len(topics[C.FLEET_EDGE]) == STEPS // 10 + 1
+    assert len(topics[C.TRACKS]) == len(range(0, STEPS + 1, 50))

@@ -60,6 +60,8 @@ def fleet_up(
                                        "on 127.0.0.1:--view-port; subscribe-only, the numbers stay the same.")] = False,
     view_port: Annotated[int, typer.Option("--view-port", min=1, max=65535,
                                            help="Port of the live view's Foxglove WebSocket server.")] = 8765,
+    view_stride: Annotated[int, typer.Option("--view-stride", min=1, help="The live view serves every N-th step.")]
+    = 1,
 ) -> None:
     """Start a router (unless --connect), the cloud and one edge process per UAV, and fly the scenario.
 
@@ -91,7 +93,7 @@ def fleet_up(
     try:
         options = {"connect": connect, "fleet": fleet, "log_level": log_level, "realtime": realtime, "speed": speed,
                    "agents_per_process": agents_per_process, "fork_services": fork, "direct_links": direct_links,
-                   "view_port": view_port if view else None}
+                   "view_port": view_port if view else None, "view_stride": view_stride}
         if quiet:
             result = run_fleet(sc, run_dir, **options)
         else:

@@ -42,6 +42,8 @@ def view(
     = None,
     stats: Annotated[Path | None, typer.Option("--stats", help="Write the messages served per channel (JSON) "
                                                "here at the end.")] = None,
+    stride: Annotated[int, typer.Option("--stride", min=1, help="Serve every N-th step of the per-step channels "
+                                        "(poses, u/u_hat, spikes); the scene keeps its pace.")] = 1,
     nice: Annotated[int, typer.Option("--nice", min=0, max=19, help="Lower this process's CPU priority by N "
                                       "(the fleet first on a busy host).")] = 0,
 ) -> None:
@@ -72,7 +74,8 @@ def view(
 
     try:
         served = run_view([connect] if connect else [], fleet=fleet, port=port, zenoh_config=path_text(zenoh_config),
-                          scenario=sc, duration_s=duration, stats_path=stats, console=console)
+                          scenario=sc, duration_s=duration, stats_path=stats, stride=stride,
+                          console=console)
     except ScenarioError as exc:
         fail(str(exc), code=1)
     except KeyboardInterrupt:

@@ -436,6 +436,7 @@ def run_fleet(
     fork_services: bool = True,
     direct_links: bool = False,
     view_port: int | None = None,
+    view_stride: int = 1,
 ) -> SimResult:
     """Launch and run the whole fleet; returns the same result type as `deploy.launcher.sim.run_sim`.
 
@@ -445,8 +446,8 @@ def run_fleet(
     edges are Zenoh peers on loopback, linked straight to each other (`zenoh_peer_config`): the
     control link skips the router, so a router fault no longer cuts it. ``view_port``: also start the
     live view (`neurotwin view`, a subscribe-only Zenoh client at lower CPU priority) serving the
-    Foxglove WebSocket protocol on that loopback port; the clock starts once it listens. Its death
-    after that does not stop the fleet.
+    Foxglove WebSocket protocol on that loopback port (every ``view_stride``-th step); the clock
+    starts once it listens. Its death after that does not stop the fleet.
 
     ``process_faults`` (`chaos.experiment.ProcessFault`: ``kill`` = SIGKILL, ``pause`` = SIGSTOP,
     ``resume`` = SIGCONT, ``restart`` = kill if running and start again) are applied as the run
@@ -514,7 +515,8 @@ def run_fleet(
         if view_port is not None:
             argv["viewer"] = python_argv("deploy.cli.main", "view", "--connect", endpoint, "--fleet", fleet,
                                          "--port", str(view_port), "--scenario-file", str(scenario_path),
-                                         "--stats", str(run_dir / "view_stats.json"), "--nice", "10")
+                                         "--stats", str(run_dir / "view_stats.json"), "--nice", "10",
+                                         "--stride", str(view_stride))
             procs.start("viewer", argv["viewer"]).planned_exit = True
         transport = ZenohTransport.connect([endpoint], lease_ms=lease_ms)
         recorder = FleetRecorder(transport, scenario, fleet)

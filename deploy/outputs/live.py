@@ -13,13 +13,15 @@ change -- and returns the messages of `deploy.outputs.channels` they complete, a
   once the data is ``horizon`` steps past it, with what arrived (`LiveFlight._complete`);
 - faults, as they happen: chaos commands, fate notes and liveliness changes as foxglove.Log lines.
 
+``stride``: only every stride-th step of the per-step channels (the scene and tracks keep their
+pace); ``wanted(topic)``: build only the messages of topics someone watches (the live server says).
 Memory is bounded: pending steps are sent or dropped (counted) once they fall that far behind.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
@@ -33,9 +35,11 @@ class LiveFlight:
     """Assembles the Foxglove messages of a running fleet from its recorder streams."""
 
     def __init__(self, n: int, dt: float, start_ns: int, scenario: Any = None, scene_every: int = 50,
-                 trail: int = 200, horizon: int = 1000):
+                 trail: int = 200, horizon: int = 1000, stride: int = 1,
+                 wanted: Callable[[str], bool] | None = None):
         self.n, self.dt, self.start_ns, self.scenario = n, dt, start_ns, scenario
-        self.scene_every, self.horizon = scene_every, horizon
+        self.scene_every, self.horizon, self.stride = scene_every, horizon, stride
+        self.wanted = wanted or (lambda topic: True)  # a topic nobody watches: its messages are not built
         self.ids = range(1, n + 1)
         self.trails: dict[int, deque] = {i: deque(maxlen=trail) for i in self.ids}
         self.u: dict[int, np.ndarray] = {}  # step -> (n, 3) the cloud's u (NaN: not in yet)
@@ -70,17 +74,24 @@ class LiveFlight:
             return []
         out: Out = []
         first = 0 if k0 == 0 else 1  # row 0 repeats the previous chunk's last state
+        pose_t, spikes_t = C.uav_topic(b.uav, "edge_pose"), C.uav_topic(b.uav, "spikes")
+        want_pose, want_spikes = self.wanted(pose_t), self.wanted(spikes_t)
         for j in range(first, b.n + 1):
             k = k0 + j
-            out.append((C.uav_topic(b.uav, "edge_pose"), self.ns(k), C.pose_msg(self.ns(k), b.p[j], b.v[j])))
+            if k % self.stride:
+                continue
+            if want_pose:
+                out.append((pose_t, self.ns(k), C.pose_msg(self.ns(k), b.p[j], b.v[j])))
             if k < self.closed_state:
                 continue
             row = self.state.setdefault(k, np.full((self.n, 6), np.nan))
             row[i, :3], row[i, 3:] = b.p[j], b.v[j]
         for j in range(b.n):
             k = k0 + j
-            out.append((C.uav_topic(b.uav, "spikes"), self.ns(k),
-                        C.spikes_msg(self.ns(k), k, b.uav, b.spikes[j], [])))
+            if k % self.stride:
+                continue
+            if want_spikes:
+                out.append((spikes_t, self.ns(k), C.spikes_msg(self.ns(k), k, b.uav, b.spikes[j], [])))
             if k < self.closed_control:
                 continue
             e = self.edge.setdefault(k, {"u_hat": np.full((self.n, 3), np.nan), "mode": np.full(self.n, -1)})
@@ -93,14 +104,19 @@ class LiveFlight:
             return []
         out: Out = []
         first = 0 if c.step0 == 0 else 1
+        twin_t = {i: C.uav_topic(i, "twin_pose") for i in self.ids if self.wanted(C.uav_topic(i, "twin_pose"))}
+        want_fleet = self.wanted(C.FLEET_TWIN)
         for j in range(first, c.n + 1):
             k, ns = c.step0 + j, self.ns(c.step0 + j)
-            for i in self.ids:
-                out.append((C.uav_topic(i, "twin_pose"), ns, C.pose_msg(ns, c.twin_p[j, i - 1], c.twin_v[j, i - 1])))
-            out.append((C.FLEET_TWIN, ns, C.poses_msg(ns, c.twin_p[j], c.twin_v[j])))
+            if k % self.stride:
+                continue
+            for i, topic in twin_t.items():
+                out.append((topic, ns, C.pose_msg(ns, c.twin_p[j, i - 1], c.twin_v[j, i - 1])))
+            if want_fleet:
+                out.append((C.FLEET_TWIN, ns, C.poses_msg(ns, c.twin_p[j], c.twin_v[j])))
         for j in range(c.n):
             k, ns = c.step0 + j, self.ns(c.step0 + j)
-            if k >= self.closed_control:
+            if k >= self.closed_control and k % self.stride == 0:
                 self.u[k], self.sent[k] = np.asarray(c.u[j]), np.asarray(c.sent[j], bool)
             if k % self.scene_every == 0:
                 msg = C.formation_scene(ns, k * self.dt, c.targets[j], self.scenario)
@@ -139,7 +155,7 @@ class LiveFlight:
         out: Out = []
         ns = self.ns(k)
         for i in self.ids:
-            if have[i - 1]:
+            if have[i - 1] and self.wanted(C.uav_topic(i, "control")):
                 out.append((C.uav_topic(i, "control"), ns, C.control_msg(ns, k, i, u[i - 1], e["u_hat"][i - 1],
                                                                         self.sent[k][i - 1], e["mode"][i - 1])))
         del self.edge[k], self.u[k], self.sent[k]
@@ -151,10 +167,10 @@ class LiveFlight:
             return []
         del self.state[k]
         ns = self.ns(k)
-        out: Out = [(C.FLEET_EDGE, ns, C.poses_msg(ns, row[:, :3], row[:, 3:]))]
+        out: Out = [(C.FLEET_EDGE, ns, C.poses_msg(ns, row[:, :3], row[:, 3:]))] if self.wanted(C.FLEET_EDGE) else []
         for i in self.ids:
             self.trails[i].append(row[i - 1, :3])
-        if k % self.scene_every == 0:
+        if k % self.scene_every < self.stride:  # once per scene_every steps
             msg = C.tracks_scene(ns, self.trails)
             self.latest[C.TRACKS] = (ns, msg)
             out.append((C.TRACKS, ns, msg))

@@ -13,7 +13,7 @@ chunks (a chunk is 250 steps, 2.5 s of flight at dt = 0.01).
 The server is the maintained Foxglove SDK's (``foxglove-sdk``: ``foxglove.start_server``). A viewer
 that subscribes to ``/scene`` or ``/fleet/tracks`` late gets the static scene and the newest
 formation and tracks at once. Zenoh callbacks only enqueue; one worker thread decodes, assembles
-and logs.
+and logs; messages of a channel no client subscribes to are not even built.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ class LiveView:
     """Zenoh subscriptions in, a Foxglove WebSocket server out."""
 
     def __init__(self, transport: Any, fleet: str, port: int, scenario: Scenario | None = None,
-                 scene_every: int = 50, scenario_timeout_s: float = 60.0):
+                 scene_every: int = 50, stride: int = 1, scenario_timeout_s: float = 60.0):
         import foxglove
 
         self.t, self.fleet, self.scene_every = transport, fleet, scene_every
@@ -83,7 +83,8 @@ class LiveView:
         ]
         self.scenario = scenario or self._fetch_scenario(scenario_timeout_s)
         sc = self.scenario
-        self.flight = LiveFlight(sc.n_uavs, sc.dt, time.time_ns(), sc, scene_every=scene_every)
+        self.flight = LiveFlight(sc.n_uavs, sc.dt, time.time_ns(), sc, scene_every=scene_every, stride=stride,
+                                 wanted=lambda topic: self.channels[topic].has_sinks())
         self.started = False  # log times start at the wall clock of the first data
         self.ctx = foxglove.Context()
         self.channels = {
@@ -205,7 +206,7 @@ def _listener(view: LiveView) -> Any:
 
 def run_view(connect: list[str], *, fleet: str = "default", port: int = 8765, zenoh_config: str | None = None,
              scenario: Scenario | None = None, duration_s: float | None = None, stats_path: Path | None = None,
-             console: Any = None) -> dict[str, Any]:
+             stride: int = 1, console: Any = None) -> dict[str, Any]:
     """Serve the fleet to Foxglove until Ctrl-C / SIGTERM (or ``duration_s``); returns the served-message stats."""
     import signal
 
@@ -218,7 +219,7 @@ def run_view(connect: list[str], *, fleet: str = "default", port: int = 8765, ze
     transport = ZenohTransport(zenoh_client_config(connect, config_file=zenoh_config))
     view = None
     try:
-        view = LiveView(transport, fleet, port, scenario)
+        view = LiveView(transport, fleet, port, scenario, stride=stride)
         if console is not None:
             console.print(f"view: ws://{HOST}:{view.port} (Foxglove: Open connection > Foxglove WebSocket), "
                           f"fleet {fleet!r}, {view.scenario.n_uavs} UAVs; Ctrl-C to stop", highlight=False)
