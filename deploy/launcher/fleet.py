@@ -361,6 +361,17 @@ class FleetRecorder:
             s.undeclare()
 
 
+def stop_viewer(procs: ProcessGroup, grace_s: float = 6.0) -> None:
+    """SIGTERM the live view (if any) and give it ``grace_s`` to serve what it still has queued."""
+    p = procs.get("viewer")
+    if p is None or p.popen.poll() is not None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(p.popen.pid, signal.SIGTERM)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        p.popen.wait(timeout=grace_s)
+
+
 def wait_listening(procs: ProcessGroup, name: str, port: int, timeout_s: float) -> None:
     """Wait until process ``name`` accepts TCP connections on loopback ``port``; `FleetError` if it
     exits first or the timeout passes."""
@@ -645,6 +656,7 @@ def run_fleet(
             recorder.wait(lambda: len(rec.chaos_stats) >= 1 + len(ids) or applied, 1.0, procs, "chaos counters")
         alive_at_end = {p.name: p.popen.poll() is None or p.popen.returncode == 0 for p in _newest(procs)}
     finally:
+        stop_viewer(procs)  # first, while the router still delivers what the view has yet to serve
         if recorder is not None:
             recorder.close()
         if transport is not None:

@@ -128,35 +128,36 @@ def _v(x: Any) -> dict[str, float]:
     return {"x": float(x[0]), "y": float(x[1]), "z": float(x[2])}
 
 
-def _finite(p: np.ndarray) -> bool:
-    return bool(np.all(np.isfinite(p)))
+def _finite(p: Any) -> bool:
+    return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
 
 
 _IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 
 
-def pose(p: np.ndarray, v: np.ndarray) -> dict[str, Any]:
-    """A foxglove.Pose at ``p``, yawed along the horizontal velocity ``v`` (identity when hovering)."""
-    yaw = float(np.arctan2(v[1], v[0])) if np.hypot(v[0], v[1]) > 1e-6 else 0.0
-    return {"position": _v(p), "orientation": {"x": 0.0, "y": 0.0, "z": float(np.sin(yaw / 2)),
-                                               "w": float(np.cos(yaw / 2))}}
+def pose(p: Any, v: Any) -> dict[str, Any]:
+    """A foxglove.Pose at ``p``, yawed along the horizontal velocity ``v`` (identity when hovering).
+    Scalar math (``math``, not numpy): the live view builds thousands a second."""
+    vx, vy = float(v[0]), float(v[1])
+    yaw = math.atan2(vy, vx) if math.hypot(vx, vy) > 1e-6 else 0.0
+    return {"position": _v(p), "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}
 
 
-def pose_msg(ns: int, p: np.ndarray, v: np.ndarray) -> dict[str, Any]:
+def pose_msg(ns: int, p: Any, v: Any) -> dict[str, Any]:
     return {"timestamp": stamp(ns), "frame_id": FRAME, "pose": pose(p, v)}
 
 
-def poses_msg(ns: int, p: np.ndarray, v: np.ndarray) -> dict[str, Any]:
+def poses_msg(ns: int, p: Any, v: Any) -> dict[str, Any]:
     """Every UAV's pose at one step, ``p``/``v`` (n, 3); UAVs without a finite position are left out."""
     return {"timestamp": stamp(ns), "frame_id": FRAME,
             "poses": [pose(p[i], v[i]) for i in range(len(p)) if _finite(p[i])]}
 
 
-def control_msg(ns: int, step: int, uav: int, u: np.ndarray, u_hat: np.ndarray, ref_sent: bool,
-                mode: int) -> dict[str, Any]:
-    return {"timestamp": stamp(ns), "step": step, "uav": uav, "u": _v(u), "u_hat": _v(u_hat),
-            "error": float(np.linalg.norm(np.asarray(u) - np.asarray(u_hat))), "ref_sent": bool(ref_sent),
-            "mode": MODES.get(int(mode), "unknown")}
+def control_msg(ns: int, step: int, uav: int, u: Any, u_hat: Any, ref_sent: bool, mode: int) -> dict[str, Any]:
+    uv, hv = _v(u), _v(u_hat)
+    err = math.sqrt((uv["x"] - hv["x"]) ** 2 + (uv["y"] - hv["y"]) ** 2 + (uv["z"] - hv["z"]) ** 2)
+    return {"timestamp": stamp(ns), "step": step, "uav": uav, "u": uv, "u_hat": hv, "error": err,
+            "ref_sent": bool(ref_sent), "mode": MODES.get(int(mode), "unknown")}
 
 
 def spikes_msg(ns: int, step: int, uav: int, count: int, neurons: Sequence[int]) -> dict[str, Any]:

@@ -76,25 +76,30 @@ class LiveFlight:
         first = 0 if k0 == 0 else 1  # row 0 repeats the previous chunk's last state
         pose_t, spikes_t = C.uav_topic(b.uav, "edge_pose"), C.uav_topic(b.uav, "spikes")
         want_pose, want_spikes = self.wanted(pose_t), self.wanted(spikes_t)
+        p, v, spikes = b.p.tolist(), b.v.tolist(), b.spikes.tolist()  # Python floats: cheaper to build from
         for j in range(first, b.n + 1):
             k = k0 + j
             if k % self.stride:
                 continue
             if want_pose:
-                out.append((pose_t, self.ns(k), C.pose_msg(self.ns(k), b.p[j], b.v[j])))
+                out.append((pose_t, self.ns(k), C.pose_msg(self.ns(k), p[j], v[j])))
             if k < self.closed_state:
                 continue
-            row = self.state.setdefault(k, np.full((self.n, 6), np.nan))
+            row = self.state.get(k)
+            if row is None:
+                row = self.state[k] = np.full((self.n, 6), np.nan)
             row[i, :3], row[i, 3:] = b.p[j], b.v[j]
         for j in range(b.n):
             k = k0 + j
             if k % self.stride:
                 continue
             if want_spikes:
-                out.append((spikes_t, self.ns(k), C.spikes_msg(self.ns(k), k, b.uav, b.spikes[j], [])))
+                out.append((spikes_t, self.ns(k), C.spikes_msg(self.ns(k), k, b.uav, spikes[j], [])))
             if k < self.closed_control:
                 continue
-            e = self.edge.setdefault(k, {"u_hat": np.full((self.n, 3), np.nan), "mode": np.full(self.n, -1)})
+            e = self.edge.get(k)
+            if e is None:
+                e = self.edge[k] = {"u_hat": np.full((self.n, 3), np.nan), "mode": np.full(self.n, -1)}
             e["u_hat"][i], e["mode"][i] = b.u_hat[j], chunk.modes[j]
         self.newest_edge = max(self.newest_edge, k0 + b.n)
         return out + self._complete(range(k0, k0 + b.n + 1))
@@ -106,14 +111,15 @@ class LiveFlight:
         first = 0 if c.step0 == 0 else 1
         twin_t = {i: C.uav_topic(i, "twin_pose") for i in self.ids if self.wanted(C.uav_topic(i, "twin_pose"))}
         want_fleet = self.wanted(C.FLEET_TWIN)
+        tp, tv = c.twin_p.tolist(), c.twin_v.tolist()
         for j in range(first, c.n + 1):
             k, ns = c.step0 + j, self.ns(c.step0 + j)
             if k % self.stride:
                 continue
             for i, topic in twin_t.items():
-                out.append((topic, ns, C.pose_msg(ns, c.twin_p[j, i - 1], c.twin_v[j, i - 1])))
+                out.append((topic, ns, C.pose_msg(ns, tp[j][i - 1], tv[j][i - 1])))
             if want_fleet:
-                out.append((C.FLEET_TWIN, ns, C.poses_msg(ns, c.twin_p[j], c.twin_v[j])))
+                out.append((C.FLEET_TWIN, ns, C.poses_msg(ns, tp[j], tv[j])))
         for j in range(c.n):
             k, ns = c.step0 + j, self.ns(c.step0 + j)
             if k >= self.closed_control and k % self.stride == 0:
@@ -154,10 +160,11 @@ class LiveFlight:
             return []
         out: Out = []
         ns = self.ns(k)
+        uu, uh, sent, mode = u.tolist(), e["u_hat"].tolist(), self.sent[k].tolist(), e["mode"].tolist()
         for i in self.ids:
             if have[i - 1] and self.wanted(C.uav_topic(i, "control")):
-                out.append((C.uav_topic(i, "control"), ns, C.control_msg(ns, k, i, u[i - 1], e["u_hat"][i - 1],
-                                                                        self.sent[k][i - 1], e["mode"][i - 1])))
+                out.append((C.uav_topic(i, "control"), ns,
+                            C.control_msg(ns, k, i, uu[i - 1], uh[i - 1], sent[i - 1], mode[i - 1])))
         del self.edge[k], self.u[k], self.sent[k]
         return out
 
@@ -167,7 +174,9 @@ class LiveFlight:
             return []
         del self.state[k]
         ns = self.ns(k)
-        out: Out = [(C.FLEET_EDGE, ns, C.poses_msg(ns, row[:, :3], row[:, 3:]))] if self.wanted(C.FLEET_EDGE) else []
+        rows = row.tolist()
+        out: Out = [(C.FLEET_EDGE, ns, C.poses_msg(ns, [r[:3] for r in rows], [r[3:] for r in rows]))] \
+            if self.wanted(C.FLEET_EDGE) else []
         for i in self.ids:
             self.trails[i].append(row[i - 1, :3])
         if k % self.scene_every < self.stride:  # once per scene_every steps

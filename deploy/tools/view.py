@@ -179,7 +179,7 @@ class LiveView:
         except queue.Full:
             self.stats.queue_dropped += 1
 
-    def close(self, drain_s: float = 3.0, quiet_s: float = 0.5) -> None:
+    def close(self, drain_s: float = 4.0, quiet_s: float = 0.5) -> None:
         """Serve what is queued and what still arrives until the wire is quiet for ``quiet_s`` (a fleet's
         last records may still be on their way when the view is told to stop), at most ``drain_s``; then stop."""
         deadline = time.monotonic() + drain_s
