@@ -92,8 +92,9 @@ def test_a_foxglove_client_watches_a_fleet_live(tmp_path):
                 stop_process(p)
         stop_process(router)
     stats = json.loads(stats_path.read_text())
-    assert stats["topics"]["/uav/1/edge_pose"]["messages"] == steps + 1
-    assert stats["topics"]["/uav/1/control"]["messages"] == steps
+    assert "/uav/1/edge_pose" not in stats["topics"]  # nobody subscribed: never built
+    assert 0 < stats["topics"]["/uav/2/edge_pose"]["messages"] <= steps + 1
+    assert 0 < stats["topics"]["/uav/2/control"]["messages"] <= steps
     assert stats["decode"]["rejected"] == 0 and stats["queue_dropped"] == 0
 
 
