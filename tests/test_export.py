@@ -115,7 +115,7 @@ def test_mcap_reads_back_as_a_flight_log(run_dir):
     assert t3["texts"][0]["text"] == "UAV 3"
     end = t3["lines"][0]["points"][-1]
     assert np.allclose([end[a] for a in "xyz"], rec.edge_p[STEPS, 2])
-    assert len(t3["lines"][0]["points"]) == min(200, STEPS + 1)
+    assert len(t3["lines"][0]["points"]) == STEPS // 5 + 1  # a sample every 25 // 5 steps
 
     layout = json.loads(layout_path(path).read_text())
     text = json.dumps(layout)

@@ -13,8 +13,8 @@ as Foxglove's own (``foxglove.PoseInFrame``, ``foxglove.PosesInFrame``, ``foxglo
 | ``/fleet/twin_poses``, ``/fleet/edge_poses`` | foxglove.PosesInFrame | every UAV's pose |
 | ``/uav/<id>/control`` | neurotwin.Control | the cloud's u, the SNN's u_hat, error, reference sent, mode |
 | ``/uav/<id>/spikes`` | neurotwin.Spikes | spike count and the neurons that fired |
-| ``/scene`` | foxglove.SceneUpdate | static: obstacles, region Q, room walls; then targets and CVT cells |
-| ``/fleet/tracks`` | foxglove.SceneUpdate | per UAV a trajectory line (the last ``trail`` samples) and its id label |
+| ``/scene`` | foxglove.SceneUpdate | static: obstacles, room walls; then targets, region Q and CVT cells |
+| ``/fleet/tracks`` | foxglove.SceneUpdate | per UAV a trajectory line (``trail`` samples, `trail_every`) and id label |
 | ``/faults`` | foxglove.Log | the fault timeline: a line when a fault starts and when it ends |
 """
 
@@ -297,6 +297,12 @@ def formation_scene(ns: int, t: float, targets: np.ndarray, sc: Scenario | None)
                                                        (0.2, 0.5, 1.0, 0.15))]))
         ents.append(_cells_entity(ns, np.asarray(targets, float), lo, hi))
     return {"deletions": [], "entities": ents}
+
+
+def trail_every(scene_every: int) -> int:
+    """Steps between the samples of a trajectory line: five per scene update (``trail`` samples then
+    cover ``trail / 5`` scene updates of flight)."""
+    return max(1, scene_every // 5)
 
 
 def tracks_scene(ns: int, trails: dict[int, Sequence[np.ndarray]]) -> dict[str, Any]:

@@ -85,6 +85,7 @@ def run_messages(run: Run, stride: int = 1, scene_every: int = 50, trail: int = 
     raster, starts = _raster_by_step(run.raster, rec.steps)
     events = deque(fault_events(faults(run.report), rec.steps * rec.dt))
     trails = {i: deque(maxlen=trail) for i in ids}
+    every = C.trail_every(scene_every) * stride
     for k in range(0, rec.steps + 1, stride):
         ns = C.step_ns(start, k, rec.dt)
         while events and events[0].t_s <= k * rec.dt + 1e-9:
@@ -100,8 +101,9 @@ def run_messages(run: Run, stride: int = 1, scene_every: int = 50, trail: int = 
             for i in ids:
                 yield C.uav_topic(i, side), ns, C.pose_msg(ns, p_arr[k, i - 1], v_arr[k, i - 1])
             yield fleet, ns, C.poses_msg(ns, p_arr[k], v_arr[k])
-        for i in ids:
-            trails[i].append(rec.edge_p[k, i - 1])
+        if k % every == 0:
+            for i in ids:
+                trails[i].append(rec.edge_p[k, i - 1])
         if k % scene_every == 0 or k + stride > rec.steps:
             yield C.TRACKS, ns, C.tracks_scene(ns, trails)
         if k == rec.steps:

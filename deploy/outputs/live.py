@@ -177,8 +177,9 @@ class LiveFlight:
         rows = row.tolist()
         out: Out = [(C.FLEET_EDGE, ns, C.poses_msg(ns, [r[:3] for r in rows], [r[3:] for r in rows]))] \
             if self.wanted(C.FLEET_EDGE) else []
-        for i in self.ids:
-            self.trails[i].append(row[i - 1, :3])
+        if k % (C.trail_every(self.scene_every) * self.stride) == 0:
+            for i in self.ids:
+                self.trails[i].append(row[i - 1, :3])
         if k % self.scene_every < self.stride:  # once per scene_every steps
             msg = C.tracks_scene(ns, self.trails)
             self.latest[C.TRACKS] = (ns, msg)
