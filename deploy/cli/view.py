@@ -81,7 +81,7 @@ def view(
     except KeyboardInterrupt:
         return
     except Exception as exc:  # zenoh.ZError: no router there; the server cannot bind
-        fail(f"cannot serve the view: {exc}", code=1)
+        fail(f"cannot serve the view: {str(exc).split(' at /')[0].splitlines()[0][:200]}", code=1)
     topics = served["topics"]
     console.print(f"view: served {sum(t['messages'] for t in topics.values())} messages on {len(topics)} channels"
                   f" over {served['span_s']:.1f} s")

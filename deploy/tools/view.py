@@ -36,6 +36,7 @@ from deploy.outputs.live import LiveFlight
 log = logging.getLogger("neurotwin.view")
 
 HOST = "127.0.0.1"  # loopback only: the viewer has no access control of its own
+CONNECT_TIMEOUT_MS = 15_000  # no router there after this long: a clear error, not a wait forever
 QUEUE_MAX = 4096  # wire messages waiting for the worker; beyond, the newest are dropped (counted)
 
 
@@ -216,7 +217,8 @@ def run_view(connect: list[str], *, fleet: str = "default", port: int = 8765, ze
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
-    transport = ZenohTransport(zenoh_client_config(connect, config_file=zenoh_config))
+    transport = ZenohTransport(zenoh_client_config(connect, config_file=zenoh_config,
+                                                   connect_timeout_ms=CONNECT_TIMEOUT_MS))
     view = None
     try:
         view = LiveView(transport, fleet, port, scenario, stride=stride)
