@@ -11,7 +11,18 @@ from typing import Annotated
 
 import typer
 
-from deploy.cli.options import Fleet, ScenarioFile, console, fail, path_text, protocol_fleet_ok
+from deploy.cli.options import (
+    CONNECT_TIMEOUT_S,
+    ConnectTimeout,
+    Fleet,
+    ScenarioFile,
+    check_connect,
+    console,
+    fail,
+    path_text,
+    protocol_fleet_ok,
+    zenoh_failures,
+)
 
 DEFAULT_PORT = 8765  # Foxglove's usual WebSocket port
 ViewPort = Annotated[int, typer.Option("--port", "-p", min=0, max=65535,
@@ -46,6 +57,7 @@ def view(
                                         "(poses, u/u_hat, spikes); the scene keeps its pace.")] = 1,
     nice: Annotated[int, typer.Option("--nice", min=0, max=19, help="Lower this process's CPU priority by N "
                                       "(the fleet first on a busy host).")] = 0,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT_S,
 ) -> None:
     """Serve a running fleet to Foxglove: poses, twin poses, u and u_hat, spikes, mode, the scene (targets,
     obstacles, walls, CVT cells), trajectories and faults; the channels of `neurotwin export --mcap`.
@@ -57,6 +69,7 @@ def view(
 
     if connect is None and zenoh_config is None:
         fail("need --connect ENDPOINT or --zenoh-config FILE")
+    check_connect(connect, zenoh_config=zenoh_config)
     try:
         protocol_fleet_ok(fleet)
         sc = load_file(scenario_file) if scenario_file is not None else None
@@ -73,13 +86,16 @@ def view(
     from deploy.tools.view import run_view
 
     try:
-        served = run_view([connect] if connect else [], fleet=fleet, port=port, zenoh_config=path_text(zenoh_config),
-                          scenario=sc, duration_s=duration, stats_path=stats, stride=stride,
-                          console=console)
+        with zenoh_failures("cannot reach the fleet: "):
+            served = run_view([connect] if connect else [], fleet=fleet, port=port,
+                              zenoh_config=path_text(zenoh_config), scenario=sc, duration_s=duration,
+                              stats_path=stats, stride=stride, connect_timeout_s=connect_timeout, console=console)
     except ScenarioError as exc:
         fail(str(exc), code=1)
     except KeyboardInterrupt:
         return
+    except typer.Exit:
+        raise
     except Exception as exc:  # zenoh.ZError: no router there; the server cannot bind
         fail(f"cannot serve the view: {str(exc).split(' at /')[0].splitlines()[0][:200]}", code=1)
     topics = served["topics"]

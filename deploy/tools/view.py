@@ -36,7 +36,6 @@ from deploy.outputs.live import LiveFlight
 log = logging.getLogger("neurotwin.view")
 
 HOST = "127.0.0.1"  # loopback only: the viewer has no access control of its own
-CONNECT_TIMEOUT_MS = 15_000  # no router there after this long: a clear error, not a wait forever
 QUEUE_MAX = 4096  # wire messages waiting for the worker; beyond, the newest are dropped (counted)
 
 
@@ -207,7 +206,7 @@ def _listener(view: LiveView) -> Any:
 
 def run_view(connect: list[str], *, fleet: str = "default", port: int = 8765, zenoh_config: str | None = None,
              scenario: Scenario | None = None, duration_s: float | None = None, stats_path: Path | None = None,
-             stride: int = 1, console: Any = None) -> dict[str, Any]:
+             stride: int = 1, connect_timeout_s: float = 15.0, console: Any = None) -> dict[str, Any]:
     """Serve the fleet to Foxglove until Ctrl-C / SIGTERM (or ``duration_s``); returns the served-message stats."""
     import signal
 
@@ -218,7 +217,7 @@ def run_view(connect: list[str], *, fleet: str = "default", port: int = 8765, ze
 
     signal.signal(signal.SIGTERM, _term)
     transport = ZenohTransport(zenoh_client_config(connect, config_file=zenoh_config,
-                                                   connect_timeout_ms=CONNECT_TIMEOUT_MS))
+                                                   connect_timeout_ms=int(connect_timeout_s * 1000)))
     view = None
     try:
         view = LiveView(transport, fleet, port, scenario, stride=stride)
