@@ -68,6 +68,6 @@ def test_runtime_faults_reach_report_markdown_timeline_and_mcap(router, tmp_path
     assert (tmp_path / "run" / "safety.png").exists()
     path = export_mcap(tmp_path / "run", stride=10)
     with open(path, "rb") as fh:
-        msgs = [json.loads(m.data) for _, ch, m in make_reader(fh).iter_messages(topics=["/chaos/faults"])]
-    assert [(m["event"], m["id"], m["source"], m["params"]) for m in msgs] == [
-        ("start", "rt-loss", "runtime", {"rate": 0.5}), ("end", "rt-loss", "runtime", {"rate": 0.5})]
+        lines = [json.loads(m.data)["message"] for _, ch, m in make_reader(fh).iter_messages(topics=["/faults"])]
+    assert lines == ["loss on uav 2 (injected at runtime as rt-loss: rate 0.5): starts at 3.00 s",
+                     "loss on uav 2 (injected at runtime as rt-loss: rate 0.5): ends at 4.00 s"]

@@ -64,6 +64,12 @@ def fleet_up(
                                                "control link. Embedded router only.")] = False,
     zenoh_config: ZenohConfig = None,
     connect_timeout: ConnectTimeout = CONNECT_TIMEOUT_S,
+    view: Annotated[bool, typer.Option("--view", help="Also serve the fleet live to Foxglove (`neurotwin view`) "
+                                       "on 127.0.0.1:--view-port; subscribe-only, the numbers stay the same.")] = False,
+    view_port: Annotated[int, typer.Option("--view-port", min=1, max=65535,
+                                           help="Port of the live view's Foxglove WebSocket server.")] = 8765,
+    view_stride: Annotated[int, typer.Option("--view-stride", min=1, help="The live view serves every N-th step.")]
+    = 1,
 ) -> None:
     """Start a router (unless --connect or --zenoh-config), the cloud and one edge process per UAV, and fly
     the scenario.
@@ -94,15 +100,27 @@ def fleet_up(
         if roles and agents_per_process > 1:
             fail(f"--agents-per-process {agents_per_process}: the kit of {zenoh_config} has one edge identity "
                  "per UAV (edge-<id>.json5); use 1")
+    if view:
+        from deploy.cli.view import port_free
+
+        if not port_free(view_port):
+            fail(f"port {view_port} on 127.0.0.1 is taken: choose another with --view-port")
+        try:
+            import foxglove  # noqa: F401
+        except ImportError:
+            fail("the live view needs the Foxglove SDK: pip install 'neurotwin[view]'")
     run_dir = new_run_dir(out, sc, "fleet")
     t0 = time.perf_counter()
     try:
         options = {"connect": connect, "fleet": fleet, "log_level": log_level, "realtime": realtime, "speed": speed,
                    "agents_per_process": agents_per_process, "fork_services": fork, "direct_links": direct_links,
-                   "zenoh_config": zenoh_config, "connect_timeout_s": connect_timeout}
+                   "zenoh_config": zenoh_config, "connect_timeout_s": connect_timeout,
+                   "view_port": view_port if view else None, "view_stride": view_stride}
         if quiet:
             result = run_fleet(sc, run_dir, **options)
         else:
+            if view:
+                console.print(f"view: ws://127.0.0.1:{view_port} (Foxglove: Open connection > Foxglove WebSocket)")
             with progress_bar("fleet") as progress:
                 task = progress.add_task(sc.name, total=sc.steps, info="starting services")
                 last = [0.0]

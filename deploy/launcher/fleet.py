@@ -408,6 +408,36 @@ class FleetRecorder:
             s.undeclare()
 
 
+def stop_viewer(procs: ProcessGroup, grace_s: float = 6.0) -> None:
+    """SIGTERM the live view (if any) and give it ``grace_s`` to serve what it still has queued."""
+    p = procs.get("viewer")
+    if p is None or p.popen.poll() is not None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(p.popen.pid, signal.SIGTERM)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        p.popen.wait(timeout=grace_s)
+
+
+def wait_listening(procs: ProcessGroup, name: str, port: int, timeout_s: float) -> None:
+    """Wait until process ``name`` accepts TCP connections on loopback ``port``; `FleetError` if it
+    exits first or the timeout passes."""
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    p = procs.get(name)
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.5)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        if p is not None and p.popen.poll() is not None:
+            raise FleetError(f"process {name} exited with status {p.popen.returncode}:\n{p.tail()}")
+        if time.monotonic() > deadline:
+            raise FleetError(f"timed out after {timeout_s:g} s waiting for {name} to listen on port {port}")
+        time.sleep(0.1)
+
+
 def python_argv(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
 
@@ -480,6 +510,8 @@ def run_fleet(
     direct_links: bool = False,
     zenoh_config: Path | None = None,
     connect_timeout_s: float = START_TIMEOUT_S,
+    view_port: int | None = None,
+    view_stride: int = 1,
 ) -> SimResult:
     """Launch and run the whole fleet; returns the same result type as `deploy.launcher.sim.run_sim`.
 
@@ -490,7 +522,10 @@ def run_fleet(
     control link skips the router, so a router fault no longer cuts it. ``zenoh_config``: the
     launcher's client json5 (a kit's launcher.json5, `kit_role_configs`): the router it names is
     used, the services get their roles' files; ``connect_timeout_s`` bounds the wait for an outside
-    router (`common.endpoints.ConnectError`).
+    router (`common.endpoints.ConnectError`). ``view_port``: also start the live view (`neurotwin
+    view`, a subscribe-only Zenoh client at lower CPU priority; with a kit, its ``monitor.json5``)
+    serving the Foxglove WebSocket protocol on that loopback port (every ``view_stride``-th step);
+    the clock starts once it listens. Its death after that does not stop the fleet.
 
     ``process_faults`` (`chaos.experiment.ProcessFault`: ``kill`` = SIGKILL, ``pause`` = SIGSTOP,
     ``resume`` = SIGCONT, ``restart`` = kill if running and start again) are applied as the run
@@ -563,6 +598,15 @@ def run_fleet(
             procs.start(name, argv[name])
             for uav in group:
                 hosts[f"edge:{uav}"] = name
+        if view_port is not None:
+            monitor = zenoh_config.parent / "monitor.json5" if zenoh_config is not None else None
+            where = ["--connect", endpoint] if endpoint else \
+                ["--zenoh-config", str(monitor if monitor is not None and monitor.is_file() else zenoh_config)]
+            argv["viewer"] = python_argv("deploy.cli.main", "view", *where, "--fleet", fleet,
+                                         "--port", str(view_port), "--scenario-file", str(scenario_path),
+                                         "--stats", str(run_dir / "view_stats.json"), "--nice", "10",
+                                         "--stride", str(view_stride))
+            procs.start("viewer", argv["viewer"]).planned_exit = True
         if transport is None:
             transport = ZenohTransport.connect([endpoint], lease_ms=lease_ms)
         recorder = FleetRecorder(transport, scenario, fleet)
@@ -571,6 +615,8 @@ def run_fleet(
         wanted = {protocol.cloud_alive_key(fleet)} | {protocol.uav_alive_key(fleet, u) for u in ids}
         rec = recorder
         recorder.wait(lambda: wanted <= rec.alive, START_TIMEOUT_S, procs, "every service's liveliness token")
+        if view_port is not None:
+            wait_listening(procs, "viewer", view_port, START_TIMEOUT_S)
         t_start = time.perf_counter() - t0
 
         t1 = time.perf_counter()
@@ -708,6 +754,7 @@ def run_fleet(
             recorder.wait(lambda: len(rec.chaos_stats) >= 1 + len(ids) or applied, 1.0, procs, "chaos counters")
         alive_at_end = {p.name: p.popen.poll() is None or p.popen.returncode == 0 for p in _newest(procs)}
     finally:
+        stop_viewer(procs)  # first, while the router still delivers what the view has yet to serve
         if recorder is not None:
             recorder.close()
         if transport is not None:
