@@ -21,7 +21,8 @@ __all__ = ["WALL_KEYS", "comparable", "record_differences", "report_differences"
 # wall-clock entries of a report (dotted paths; "*" = every element of a list)
 WALL_KEYS = ("wall_s", "timings.startup_s", "timings.stepping_s", "timings.report_s", "timings.process_faults.*.t_s",
              "timings.runtime_faults.*.wall_t", "runtime_faults.*.wall_t", "timings.runtime_faults.*.heard_step",
-             "runtime_faults.*.heard_step")  # when the launcher heard a runtime command depends on the wall clock
+             "runtime_faults.*.heard_step",  # when the launcher heard a runtime command depends on the wall clock
+             "run.started_unix", "run.command")  # when and how the run was started, not what it did
 
 
 def comparable(report: Mapping[str, Any]) -> Any:
