@@ -182,6 +182,8 @@ def build_report(
             "id": i + 1,
             "neurons": int(neurons[i]),
             "spikes": int(spikes[i]),
+            # the paper's quantity: the SNN fires a neuron at most once per step (edge_agent/snn.py),
+            # so the spike count is the number of distinct neuron-step firings
             "utilization": float(spikes[i] / (neurons[i] * steps)),
             "weight_updates": int(weight_updates[i]),
             "tracking_rmse": float(np.sqrt(np.nanmean(err[:, i] ** 2))),

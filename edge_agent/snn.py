@@ -24,13 +24,16 @@ Discretisation (ours; the paper gives none). One call of `step` advances dt:
    starts at 0, so we keep ``Omega_s = D^T W`` exactly with ``W += eta dt outer(e, psi)``.
    With the paper's eta (1e-2, 1e-3) the learned drive stays small: between references the
    network mostly holds its output, like a coder that holds the last u, plus its spike floor.
-4. Greedy spiking (Boerlin-style): while ``max_i (V_i - T_i) > 0`` the arg-max neuron fires one
-   spike, a Dirac delta: ``r_i += 1``, ``V -= Omega_f[:, i]`` (its fast-weight column), u_hat += D_i.
-   The membrane is re-checked after every spike, so each spike lowers the cost of eq. 1 and no
-   two neurons fire for the same error. At most ``max_spikes_per_step`` spikes per step (default
-   N; it binds only in the first steps, when u_hat rises from 0 to the first u, ~0.3 m/s^2 per
-   step at decoder_scale 0.002); neurons left above threshold keep firing on the next steps,
-   reference or not.
+4. Greedy spiking (Boerlin-style) with a refractory step: while some neuron that has not fired
+   in this step has ``V_i - T_i > 0``, the arg-max of them fires one spike, a Dirac delta:
+   ``r_i += 1``, ``V -= Omega_f[:, i]`` (its fast-weight column), u_hat += D_i. The membrane is
+   re-checked after every spike, so each spike lowers the cost of eq. 1 and no two neurons fire
+   for the same error; a neuron that fired cannot fire again in the same step (at most one spike
+   per neuron per step, as the paper's utilization -- spikes over N x steps -- assumes and as a
+   neuromorphic chip's refractory period has it). So u_hat moves at most ~N |D_i| / 4 per step
+   (the neurons whose D_i points along the error, ~half of them, each adding ~|D_i| cos); neurons
+   left above threshold fire on the next steps, reference or not. ``max_spikes_per_step``
+   (default N, which the refractory rule never exceeds) caps the spikes of a step further.
    The authors' variant (every neuron above threshold fires at most once, r += dt per spike) was
    measured to leave a dead zone ~50x one output step and a lagging, oscillating output.
 
@@ -161,6 +164,7 @@ class SpikeCodingNetwork:
     def _derive(self) -> None:
         """Quantities fixed by D: thresholds T, |D_i|, the rows of D, and the step's scratch arrays."""
         self.T = 0.5 * (np.einsum("ij,ij->j", self.D, self.D) + self.nu_c + self.mu_c)  # thresholds
+        self._T_block = self.T.copy()  # the greedy loop's thresholds: +inf where a neuron already fired
         self.d_norm = np.sqrt(np.einsum("ij,ij->j", self.D, self.D))
         self._rho_T = float(np.min(self.T / self.d_norm))  # rho at V = 0
         self._rows = list(self.D)  # D[k] views, for D^T x = sum_k D[k] x_k
@@ -315,6 +319,7 @@ class SpikeCodingNetwork:
             if self.max_spikes > 0 and diff[i] > 0.0:
                 fired_l: list[int] = []
                 M, G, cols, mu_c, rb, xb = self.M, self.G, self._cols, self.mu_c, self.rb, self.xb
+                Tb = self._T_block  # T with +inf at the neurons that fired this step (refractory)
                 cap = self.max_spikes
                 inv = 1.0 / s  # a spike adds 1 to r = s rb
                 while True:
@@ -323,16 +328,18 @@ class SpikeCodingNetwork:
                     uh = [x + inv * y for x, y in zip(uh, cols[i], strict=True)]  # uhb += inv D[:, i]
                     V -= G[i]  # Omega_f[:, i] = D^T D_i + mu' e_i
                     V[i] -= mu_c
+                    Tb[i] = math.inf
                     ops += 2 + p + o + n
                     fired_l.append(i)
                     if len(fired_l) >= cap:
                         break
-                    np.subtract(V, T, out=diff)
+                    np.subtract(V, Tb, out=diff)
                     i = int(diff.argmax())
                     ops += 2 * n
                     if diff[i] <= 0.0:
                         break
                 fired = np.array(fired_l, dtype=np.int64)
+                Tb[fired] = T[fired]
             self.V0, self.c = V, 1.0
             self._q = [0.0] * o
             # rho = min_i min(T_i, T_i - V_i) / |D_i|; dividing by |D_i| > 0 is monotone, so this is
@@ -445,10 +452,12 @@ class LiteralSpikeCodingNetwork:
             if np.linalg.norm(e) > self.params.error_threshold:  # eq. 3
                 self.Omega_s += self.params.eta * self.dt * np.outer(self.D.T @ e, psi)
                 self.weight_updates += 1
+        fired = np.zeros(len(self.T), dtype=bool)  # one spike per neuron per step
         for _ in range(self.max_spikes):
-            i = int(np.argmax(self.V - self.T))
-            if self.V[i] - self.T[i] <= 0:
+            i = int(np.argmax(np.where(fired, -np.inf, self.V - self.T)))
+            if fired[i] or self.V[i] - self.T[i] <= 0:
                 break
+            fired[i] = True
             self.r[i] += 1.0
             self.V = self.V - self.Omega_f[:, i]
             self.u_hat = self.D @ self.r

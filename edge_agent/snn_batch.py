@@ -100,6 +100,7 @@ class SpikeCodingNetworkBatch:
         """T and |D_i| of every row (the same expressions as `SpikeCodingNetwork`)."""
         self.T = np.stack([0.5 * (np.einsum("ij,ij->j", d, d) + self.nu_c + self.mu_c) for d in self.D])
         self.d_norm = np.stack([np.sqrt(np.einsum("ij,ij->j", d, d)) for d in self.D])
+        self._T_block = self.T.copy()  # the greedy loop's thresholds: +inf where a neuron already fired
         if self.store_fast_weights:
             D = self.D
             g = D[:, 0, :, None] * D[:, 0, None, :]  # G[m, i] = D_m^T D_m,i (the same sums as the single net)
@@ -111,6 +112,7 @@ class SpikeCodingNetworkBatch:
         d = self.D[m]
         self.T[m] = 0.5 * (np.einsum("ij,ij->j", d, d) + self.nu_c + self.mu_c)
         self.d_norm[m] = np.sqrt(np.einsum("ij,ij->j", d, d))
+        self._T_block[m] = self.T[m]
         if self.G is not None:
             g = d[0][:, None] * d[0]
             for k in range(1, self.n_out):
@@ -302,6 +304,7 @@ class SpikeCodingNetworkBatch:
                 go = diff[np.arange(n_live), i] > 0.0
                 act = np.arange(mm)[live][go]
                 i = i[go]
+                Tb = self._T_block  # T with +inf where a row's neuron already fired this step (refractory)
                 count = 0
                 while act.size:
                     inv = 1.0 / self.s[act]
@@ -313,17 +316,21 @@ class SpikeCodingNetworkBatch:
                     else:
                         self.V0[act] -= self._dtx(act, self.D[act, :, i])  # the same sums, formed on the fly
                     self.V0[act, i] -= self.mu_c
+                    Tb[act, i] = np.inf
                     ops[act] += 2 + p + o + n
                     rows_log.append(act)
                     neurons_log.append(i)
                     count += 1  # every row still in the loop has fired `count` spikes this step
                     if count >= self.max_spikes:
                         break
-                    diff = self.V0[act] - T[act]
+                    diff = self.V0[act] - Tb[act]
                     i = diff.argmax(axis=1)
                     ops[act] += 2 * n
                     go = diff[np.arange(act.size), i] > 0.0
                     act, i = act[go], i[go]
+                if rows_log:
+                    done_r, done_i = np.concatenate(rows_log), np.concatenate(neurons_log)
+                    Tb[done_r, done_i] = T[done_r, done_i]
             self.c[live] = 1.0
             self.Q[live] = 0.0
             self.rho[live] = (np.minimum(T[live], T[live] - self.V0[live]) / self.d_norm[live]).min(axis=1)

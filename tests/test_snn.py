@@ -55,6 +55,22 @@ def test_fast_matches_literal(params: SNN) -> None:
         assert between > 0  # the learned drive alone made neurons fire
 
 
+def test_one_spike_per_neuron_per_step() -> None:
+    """A large jump of u: the refractory rule spreads the spikes over steps, never two per neuron."""
+    fast = SpikeCodingNetwork(TABLE5, DT, seed=8)
+    slow = LiteralSpikeCodingNetwork(TABLE5, DT, seed=8)
+    u = np.array([3.0, -2.0, 1.0])
+    counts = []
+    for _ in range(40):
+        np.testing.assert_allclose(fast.step(u), slow.step(u), rtol=0, atol=1e-9)
+        fired = fast.fired_last_step
+        assert len(np.unique(fired)) == fired.size == fast.spikes_last_step
+        counts.append(fast.spikes_last_step)
+    assert fast.spikes_total == slow.spikes_total
+    assert counts[0] < TABLE5.neurons and sum(c > 0 for c in counts) > 3  # spread over several steps
+    assert np.linalg.norm(u - fast.u_hat) < 0.02  # and still reaches u
+
+
 def test_tracks_known_signal_sparsely() -> None:
     """Bounded error (within 1.5x of a coder that holds each received u) at < 10 % utilization."""
     net = SpikeCodingNetwork(TABLE3, DT, seed=1)
@@ -72,12 +88,12 @@ def test_tracks_known_signal_sparsely() -> None:
 def test_quiet_steps_cost_little() -> None:
     """Counted ops: a quiet step (no reference, no spike) is a small fraction of an active one."""
     net = SpikeCodingNetwork(dataclasses.replace(TABLE5, error_threshold=1e9), DT, seed=2)
-    net.step(np.array([0.3, -0.2, 0.1]))
-    active = net.ops_last_step
+    for _ in range(10):  # at most one spike per neuron per step: u_hat reaches u in a few steps
+        net.step(np.array([0.3, -0.2, 0.1]))
     net.step(None)
     assert net.spikes_last_step == 0 and net.ops_last_step <= 5  # W == 0: only the scalar decays
     net = SpikeCodingNetwork(TABLE5, DT, seed=2)
-    for _ in range(3):
+    for _ in range(30):
         net.step(np.array([1.0, -1.0, 0.5]))
     assert net.weight_updates >= 1 and net.W.any()  # learning happened: the slow drive is live
     active = net.ops_last_step
