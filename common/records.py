@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -94,6 +95,11 @@ def hold_coder(u: np.ndarray, ref_sent: np.ndarray) -> np.ndarray:
     return held
 
 
+def saturated_fraction(saturated_steps: int, dendrite_steps: int) -> float | None:
+    """The fraction of an SNN's dendrite-steps with a saturated input (None before its first step)."""
+    return saturated_steps / dendrite_steps if dendrite_steps else None
+
+
 def _rms(x: np.ndarray, axis: int = 0) -> np.ndarray:
     return np.sqrt(np.mean(x * x, axis=axis)) if x.shape[axis] else np.zeros(x.shape[1 - axis])
 
@@ -145,6 +151,7 @@ def build_report(
     baseline_ref_bytes: float,
     baseline_state_bytes: float,
     extra: dict[str, Any] | None = None,
+    saturated_dendrites: Sequence[float | None] | None = None,
 ) -> dict[str, Any]:
     """The DESIGN.md report: per-UAV spikes, tracking, deviation, bandwidth; fleet safety and savings.
 
@@ -179,6 +186,8 @@ def build_report(
             "state_msgs": int(state_msgs[i]),
             "state_bytes": int(state_bytes[i]),
             "snn_ops": int(snn_ops[i]),
+            # the fraction of dendrite-steps with |M^T r + theta| > 3 (tanh saturated; edge_agent/snn.py)
+            "saturated_dendrite_fraction": saturated_dendrites[i] if saturated_dendrites else None,
         })
     sep = min_separation_series(record.edge_p)
     safety = safety_events(scenario, record.edge_p, dt, sep)

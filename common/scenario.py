@@ -148,9 +148,30 @@ class Lloyd:
     beta2: float = 0.99
 
 
+#: The time in which the network can swing its output across the whole envelope (0 to u_max): the
+#: paper's reference period (every 5th step of 0.01 s), so the SNN can follow any change the
+#: envelope allows between two references of the paper's schedule.
+SLEW_TIME_S = 0.05
+#: predict mode: the fraction of a reference's prediction error one eq.-3 update removes (normalised
+#: LMS), and the fraction of the slow weights an update forgets (so what a jump of the law taught
+#: fades within a few references). Chosen once on deploy15, flock6 and swarm100 (README), not per scenario.
+LEARN_GAIN = 0.5
+LEARN_DECAY = 0.3
+SNN_MODES = ("predict", "hold")
+DEFAULT_SNN_MODE = "predict"
+
+
 @dataclass(frozen=True)
 class SNN:
-    """Spike-coding network parameters (eq. 1-3, Tables 3 and 5) and our discretisation choices."""
+    """Spike-coding network parameters (eq. 1-3, Tables 3 and 5) and our discretisation choices.
+
+    ``decoder_scale`` and ``error_threshold`` left out of a scenario file follow from the envelope
+    and the network size (`derived_decoder_scale`, `derived_error_threshold`); a file may set them.
+    ``mode``: ``"predict"`` -- the slow connections take the network's own decoded rates and what
+    the edge senses (its velocity) as input currents and eq. 3 learns how u evolves between
+    references; ``"hold"`` -- the slow connections take only the dendrites of the raw rates (the
+    earlier network: between references it holds its output). See edge_agent/snn.py.
+    """
 
     neurons: int
     dendrites: int
@@ -159,10 +180,33 @@ class SNN:
     nu: float
     k: float
     eta: float
-    decoder_scale: float = 0.01  # std of D's entries (the paper's N(0,1) scaled, see edge_agent/snn.py)
-    error_threshold: float = 0.05  # |e| above which eq. 3 updates the slow weights
-    dendrite_scale: float = 1.0  # std of M's entries
+    decoder_scale: float | None = None  # std of D's entries (the paper's N(0,1) scaled, see edge_agent/snn.py)
+    error_threshold: float | None = None  # |e| above which eq. 3 updates the slow weights
+    dendrite_scale: float = 1.0  # std of M's entries (hold) / of the dendrites' read-out of the rates (predict)
     theta_scale: float = 1.0  # std of the dendritic offsets theta
+    mode: str = "hold"
+    learn_gain: float = LEARN_GAIN  # predict mode: the normalised rate of eq. 3 (edge_agent/snn.py)
+    learn_decay: float = LEARN_DECAY  # predict mode: the slow weights' decay per eq.-3 update
+
+
+def derived_decoder_scale(u_max: float, dt: float, neurons: int) -> float:
+    """The decoder scale sigma (D ~ sigma N(0, 1)) at which N neurons, each firing at most once per
+    step, move u_hat by u_max in `SLEW_TIME_S`.
+
+    With D_i ~ sigma N(0, I), the neurons whose D_i points along the error (about half) each move
+    u_hat by sigma z^+ along it, so one step of all of them moves it by N sigma E[z^+] =
+    N sigma / sqrt(2 pi). Setting (SLEW_TIME_S / dt) N sigma / sqrt(2 pi) = u_max gives
+    sigma = sqrt(2 pi) u_max dt / (N SLEW_TIME_S). The spike count of a signal is then ~ its total
+    variation / (sigma / sqrt(2 pi)), so utilization (spikes / (N steps)) is ~ mean |du| per step /
+    (u_max dt / SLEW_TIME_S): the same for every N, dt and u_max at the same relative activity.
+    """
+    return math.sqrt(2.0 * math.pi) * u_max * dt / (neurons * SLEW_TIME_S)
+
+
+def derived_error_threshold(decoder_scale: float, n_out: int = 3) -> float:
+    """eq. 3's gate: the rms |D_i| = sqrt(n_out) sigma, twice the greedy loop's residual bound
+    |D_i| / 2 (an error below it is the spike code's quantisation, nothing to learn from)."""
+    return math.sqrt(n_out) * decoder_scale
 
 
 @dataclass(frozen=True)
@@ -532,14 +576,21 @@ def _build(r: _Reader) -> Scenario:
         raise ScenarioError(f"control.r_d: must be > control.r_s (got r_d={control.r_d}, r_s={control.r_s})")
 
     rn = r.sub("snn", required=True)
+    neurons = rn.integer("neurons", ge=3, le=100_000)
+    decoder_scale = (rn.number("decoder_scale", gt=0) if rn.has("decoder_scale")
+                     else derived_decoder_scale(control.u_max, dt, neurons))
+    error_threshold = (rn.number("error_threshold", ge=0) if rn.has("error_threshold")
+                       else derived_error_threshold(decoder_scale))
     snn = SNN(
-        neurons=rn.integer("neurons", ge=3, le=100_000), dendrites=rn.integer("dendrites", ge=1, le=100_000),
+        neurons=neurons, dendrites=rn.integer("dendrites", ge=1, le=100_000),
         mu=rn.number("mu", ge=0), lam=rn.number("lam", ge=0), nu=rn.number("nu", ge=0),
         k=rn.number("k", gt=0), eta=rn.number("eta", ge=0),
-        decoder_scale=rn.number("decoder_scale", 0.01, gt=0),
-        error_threshold=rn.number("error_threshold", 0.05, ge=0),
+        decoder_scale=decoder_scale, error_threshold=error_threshold,
         dendrite_scale=rn.number("dendrite_scale", 1.0, ge=0),
         theta_scale=rn.number("theta_scale", 1.0, ge=0),
+        mode=rn.string("mode", DEFAULT_SNN_MODE, choices=SNN_MODES),
+        learn_gain=rn.number("learn_gain", LEARN_GAIN, ge=0, le=2),
+        learn_decay=rn.number("learn_decay", LEARN_DECAY, ge=0, le=1),
     )
     rn.done()
 

@@ -131,7 +131,8 @@ def finish_run(sc: Scenario, result, mode: str, wall: float, out: Path | None, q
                           weight_updates=result.weight_updates, snn_ops=result.snn_ops,
                           ann_ops_per_step=result.ann_ops_per_step, ref_msgs=c.ref_msgs, ref_bytes=c.ref_bytes,
                           state_msgs=c.state_msgs, state_bytes=c.state_bytes, baseline_ref_bytes=ref_b,
-                          baseline_state_bytes=state_b, extra={"timings": dict(result.timings)})
+                          baseline_state_bytes=state_b, extra={"timings": dict(result.timings)},
+                          saturated_dendrites=result.saturated_dendrites)
     run_dir = run_dir or new_run_dir(out, sc, mode)
     report["timings"]["report_s"] = time.perf_counter() - t_rep
     path = write_run(run_dir, sc, result.record, result.raster, report)

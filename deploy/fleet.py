@@ -52,7 +52,7 @@ from chaos.experiment import ProcessFault
 from common import auth, harness, protocol
 from common.clock import batch_plan
 from common.protocol import DecodeStats
-from common.records import MODE_CODES, FlightRecord
+from common.records import MODE_CODES, FlightRecord, saturated_fraction
 from common.scenario import Scenario, dumps
 from common.transport import ZenohTransport, free_loopback_port
 from deploy.sim import LinkCounters, SimResult
@@ -632,6 +632,9 @@ def run_fleet(
         weight_updates=[by_id[u].weight_updates if u in by_id else 0 for u in ids],
         snn_ops=[by_id[u].snn_ops if u in by_id else 0 for u in ids],
         ann_ops_per_step=[by_id[u].ann_ops_per_step if u in by_id else 0 for u in ids],
+        saturated_dendrites=[saturated_fraction(by_id[u].stats.get("saturated_dendrite_steps", 0),
+                                                by_id[u].stats.get("dendrite_steps", 0)) if u in by_id else None
+                             for u in ids],
         timings={"startup_s": t_start, "stepping_s": t_step, "rejected": recorder.stats.rejected_total,
                  "edge_rejected": sum(s.rejected for s in sums), "process_faults": applied,
                  "alive_at_end": alive_at_end,

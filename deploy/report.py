@@ -234,21 +234,22 @@ def snn_step_timing(scenario: Scenario, record: FlightRecord, uav: int, repeats:
     stream (``u`` at the steps a reference was sent, nothing otherwise), split by step class:
     quiet (no reference, no spike), reference without spike, spiking. Also a dense ANN step with the
     same matrix sizes for comparison. Numbers are machine-dependent: reported, never asserted."""
-    from edge_agent.agent import snn_seed
-    from edge_agent.snn import SpikeCodingNetwork
+    from edge_agent.agent import edge_snn, sensed
 
     i = uav - 1
     u, sent = record.u[:, i], record.ref_sent[:, i]
     best: np.ndarray | None = None
     spikes = np.zeros(record.steps, dtype=np.int64)
     for _ in range(max(1, repeats)):
-        snn = SpikeCodingNetwork(scenario.snn, record.dt, n_out=3, seed=snn_seed(scenario, uav))
+        snn = edge_snn(scenario, uav)
+        x = sensed(scenario, record.edge_v[:, i])  # the input currents the edge had at each step
         ns = np.empty(record.steps, dtype=np.int64)
         clock = time.perf_counter_ns
         for k in range(record.steps):
             ref = u[k] if sent[k] else None
+            xk = x[k]
             t0 = clock()
-            snn.step(ref)
+            snn.step(ref, xk)
             ns[k] = clock() - t0
             spikes[k] = snn.spikes_last_step
         best = ns if best is None else np.minimum(best, ns)
@@ -269,7 +270,7 @@ def _dense_ann_step_us(snn: Any, reps: int = 2000) -> float:
     """Median wall time of one dense step with the SNN's matrices: D^T e, Omega_f r, M^T r, Omega_s psi, D r."""
     rng = np.random.default_rng(0)
     D, Of, M = snn.D, snn.Omega_f, snn.M
-    Os = rng.standard_normal((snn.n, snn.p))
+    Os = rng.standard_normal((snn.n, snn.p))  # (predict mode's N extra MACs per input current: not timed)
     r, e = rng.standard_normal(snn.n), rng.standard_normal(D.shape[0])
     ns = np.empty(reps, dtype=np.int64)
     for j in range(reps):

@@ -24,7 +24,7 @@ from cloud_service.core import CloudCore
 from common import auth, protocol
 from common.clock import batch_plan
 from common.harness import telemetry
-from common.records import MODE_CODES, FlightRecord
+from common.records import MODE_CODES, FlightRecord, saturated_fraction
 from common.scenario import Scenario
 from edge_agent.agent import EdgeCore
 
@@ -67,6 +67,7 @@ class SimResult:
     snn_ops: list[int]
     ann_ops_per_step: list[int]
     timings: dict[str, float]
+    saturated_dendrites: list[float | None] = field(default_factory=list)  # per UAV, None: not known
 
 
 def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | None = None, *,
@@ -143,4 +144,5 @@ def run_sim(scenario: Scenario, on_batch: Callable[[int, FlightRecord], None] | 
         snn_ops=[e.snn.ops_total for e in edges],
         ann_ops_per_step=[e.snn.dense_ann_ops_per_step() for e in edges],
         timings={"setup_s": t_setup, "stepping_s": t_step},
+        saturated_dendrites=[saturated_fraction(e.snn.saturated_steps, e.snn.dendrite_steps) for e in edges],
     )

@@ -24,6 +24,7 @@ from common.scenario import Scenario
 from edge_agent.snn import SpikeCodingNetwork
 
 MODES = ("track", "hold", "failsafe")
+SENSED = 3  # the SNN's input currents (predict mode): the UAV's velocity / v_max
 
 
 class EdgeStep(NamedTuple):
@@ -41,6 +42,18 @@ def snn_seed(scenario: Scenario, uav_id: int) -> list[int]:
     return [scenario.seed, 3, uav_id]
 
 
+def edge_snn(scenario: Scenario, uav_id: int) -> SpikeCodingNetwork:
+    """UAV ``uav_id``'s network: its seed, the envelope's u_max as the dendrites' scale and, in
+    predict mode, `SENSED` input currents (`sensed`)."""
+    return SpikeCodingNetwork(scenario.snn, scenario.dt, n_out=3, seed=snn_seed(scenario, uav_id), n_in=SENSED,
+                              u_scale=scenario.control.u_max)
+
+
+def sensed(scenario: Scenario, v: np.ndarray) -> np.ndarray:
+    """The SNN's input currents from what the UAV senses: its velocity / v_max."""
+    return v * (1.0 / scenario.control.v_max)
+
+
 class EdgeCore:
     """One UAV: SNN + double integrator + link-loss modes."""
 
@@ -48,7 +61,8 @@ class EdgeCore:
         self.scenario = scenario
         self.uav_id = uav_id
         self.dt = scenario.dt
-        self.snn = SpikeCodingNetwork(scenario.snn, scenario.dt, n_out=3, seed=snn_seed(scenario, uav_id))
+        self.snn = edge_snn(scenario, uav_id)
+        self._inv_vmax = 1.0 / scenario.control.v_max
         self.p = np.array(p0, dtype=float)
         self.v = np.zeros(3) if v0 is None else np.array(v0, dtype=float)
         sched = scenario.schedule
@@ -62,7 +76,7 @@ class EdgeCore:
         """One step: feed the reference (or nothing) to the SNN, fly the plant on its output."""
         silent = self.silent_steps = 0 if u_ref is not None else self.silent_steps + 1
         snn = self.snn
-        u_hat = snn.step(u_ref)
+        u_hat = snn.step(u_ref, self.v * self._inv_vmax)  # = sensed(scenario, v), without the call
         if silent > self.failsafe_after:
             mode = "failsafe"
             u_applied = -self.scenario.failsafe.kv_hold * self.v

@@ -414,7 +414,9 @@ class EdgeService(ServiceShell):
             uav=self.uav, neurons=self.scenario.snn.neurons, spikes=snn.spikes_total,
             weight_updates=snn.weight_updates, snn_ops=snn.ops_total, ann_ops_per_step=snn.dense_ann_ops_per_step(),
             rejected=self.stats.rejected_total, raster_steps=steps, raster_neurons=neurons,
-            stats={f"rejected.{k}": v for k, v in self.stats.rejected.items()} | {"accepted": self.stats.accepted})
+            stats={f"rejected.{k}": v for k, v in self.stats.rejected.items()} | {
+                "accepted": self.stats.accepted, "dendrite_steps": snn.dendrite_steps,
+                "saturated_dendrite_steps": snn.saturated_steps})
 
     def handle_tick(self, tick: protocol.Tick) -> bool:
         """Process one tick; returns False at the stop tick."""

@@ -69,18 +69,40 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from common.scenario import SNN
+from common.scenario import SNN, derived_error_threshold
 
+LEARN_CLIP = 4.0  # predict: eq. 3 counts an error beyond this many thresholds as this many (a jump of the law)
+SATURATED = 3.0  # a dendrite with |input| above this is saturated (tanh within 0.5 % of +-1)
 _RENORM_BELOW = 1e-3  # rescale the lazy r/M^T r/D r bases when their scalar decays below this
 
 
-def _draw(params: SNN, n_out: int, seed: int | Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fixed random matrices D (n_out x N), M (N x P) and theta (P,) from the seed."""
+def _draw(params: SNN, n_out: int, seed: int | Sequence[int], u_scale: float = 1.0
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fixed random matrices from the seed: D (n_out x N), M (N x P), theta (P,) and A.
+
+    hold: M ~ dendrite_scale N(0, 1), applied to the raw rates r; A is empty (0 x P). predict: the
+    dendrites read the rates through the decoder, M = D^T A with A (n_out x P) ~ dendrite_scale
+    N(0, 1) / u_scale, so M^T r = A^T u_hat stays O(1) however many spikes r has counted (the
+    step uses A; M is formed for the literal reference and the dense-ANN comparison)."""
+    if params.decoder_scale is None:
+        raise ValueError("snn.decoder_scale: not set (common.scenario derives it from the envelope)")
     rng = np.random.default_rng(seed)
     d = params.decoder_scale * rng.standard_normal((n_out, params.neurons))
-    m = params.dendrite_scale * rng.standard_normal((params.neurons, params.dendrites))
+    if params.mode == "predict":
+        a = params.dendrite_scale * rng.standard_normal((n_out, params.dendrites)) / u_scale
+        m = d.T @ a
+    else:
+        m = params.dendrite_scale * rng.standard_normal((params.neurons, params.dendrites))
+        a = np.zeros((0, params.dendrites))
     theta = params.theta_scale * rng.standard_normal(params.dendrites)
-    return d, m, theta
+    return d, m, theta, a
+
+
+def _threshold(params: SNN, n_out: int) -> float:
+    """eq. 3's gate |e| > threshold: the scenario's, or derived from D's scale."""
+    if params.error_threshold is not None:
+        return params.error_threshold
+    return derived_error_threshold(params.decoder_scale, n_out)
 
 
 def _costs(params: SNN, dt: float, literal: bool) -> tuple[float, float]:
@@ -120,21 +142,31 @@ class SpikeCodingNetwork:
     """
 
     def __init__(self, params: SNN, dt: float, n_out: int = 3, seed: int | Sequence[int] = 0,
-                 max_spikes_per_step: int | None = None, literal_costs: bool = False) -> None:
+                 max_spikes_per_step: int | None = None, literal_costs: bool = False, n_in: int = 0,
+                 u_scale: float = 1.0) -> None:
         if dt <= 0:
             raise ValueError(f"dt: must be > 0 (got {dt})")
         if n_out < 1:
             raise ValueError(f"n_out: must be >= 1 (got {n_out})")
+        if n_in < 0 or u_scale <= 0:
+            raise ValueError(f"n_in, u_scale: must be >= 0 and > 0 (got {n_in}, {u_scale})")
         self.params, self.dt, self.n_out = params, float(dt), int(n_out)
+        self.predict = params.mode == "predict"
+        self.n_in, self.u_scale = (int(n_in), float(u_scale)) if self.predict else (0, 1.0)
         n = self.n = params.neurons
         self.p = params.dendrites
-        self.D, self.M, self.theta = _draw(params, n_out, seed)
+        self.D, self.M, self.theta, self.A = _draw(params, n_out, seed, self.u_scale)
         self.nu_c, self.mu_c = _costs(params, dt, literal_costs)
         self._derive()
         self.a = math.exp(-params.lam * dt)  # per-step leak of r and V
         self.g = 1.0 - math.exp(-params.k * dt)  # per-step gain of the error feedback
         self.learn_rate = params.eta * dt
-        self.err_thr2 = params.error_threshold ** 2
+        self.learn_gain = params.learn_gain
+        self.learn_decay = params.learn_decay
+        self._keep = 1.0 - params.learn_decay
+        self._clip = LEARN_CLIP * _threshold(params, n_out)
+        self._clip2 = self._clip * self._clip
+        self.err_thr2 = _threshold(params, n_out) ** 2
         self.max_spikes = n if max_spikes_per_step is None else int(max_spikes_per_step)
         # lazy state: r = s*rb, M^T r = s*xb, D r = s*uhb; V = c*V0 + D^T Q
         self.s = 1.0
@@ -145,7 +177,9 @@ class SpikeCodingNetwork:
         self.V0 = np.zeros(n)
         self._q = [0.0] * n_out  # Q
         self.rho = self._rho_T  # |Q| below this: no neuron can reach threshold
-        self.W = np.zeros((n_out, self.p))  # Omega_s = D^T W
+        f = self.f = self.p + (n_out + self.n_in + 1 if self.predict else 0)  # presynaptic inputs of Omega_s
+        self.W = np.zeros((n_out, f))  # Omega_s = D^T W
+        self.z = np.zeros(f)  # predict: the presynaptic trace sum dt phi since the last reference
         self.learned = False
         self.steps = 0
         self.spikes_total = 0
@@ -154,12 +188,18 @@ class SpikeCodingNetwork:
         self.weight_updates = 0
         self.ops_total = 0
         self.ops_last_step = 0
+        self.dendrite_steps = 0  # dendrite-steps seen, and those with |M^T r + theta| > SATURATED
+        self.saturated_steps = 0
+        self.sat_last = 0  # hold: the count of the last step the dendrites were evaluated at
         # the ops of a step's fixed parts: the leak (c, Q, s); the learned drive (psi, W psi, Q);
         # a reference's feedback (e, D^T Q and D^T e, V), its relaxation and the |e| test
         o, p = n_out, self.p
         self._ops_leak = 2 + o
         self._ops_drive = 3 * p + o * p + 2 * o
         self._ops_ref = (2 * o + 2 * n * o + n) + 2 * n + (2 * o + 1)
+        # predict: the dendrites and phi (u_hat at the step's start, A^T u_hat, tanh, u_hat / u_scale)
+        self._ops_phi = o + 2 * o * p + p + o
+        self._ops_wphi = 2 * o * f + 2 * o
 
     def _derive(self) -> None:
         """Quantities fixed by D: thresholds T, |D_i|, the rows of D, and the step's scratch arrays."""
@@ -183,7 +223,23 @@ class SpikeCodingNetwork:
         self._acc = np.empty((2, n))  # [D^T Q, D^T e]
         self._tmp = np.empty(n)
         self._psi = np.empty(self.M.shape[1])
-        self._wpsi = np.empty((o, self.M.shape[1]))
+        f = self.p + (o + self.n_in + 1 if self.predict else 0)
+        self._phi = np.empty(f)
+        self._wpsi = np.empty((o, f))
+        self._a_rows = list(self.A)  # predict: the rows of A
+
+    def _dendrites(self, s0: float) -> np.ndarray:
+        """The dendrites' input at the r of the step's start (a fresh array): hold s0 xb + theta;
+        predict theta + sum_k A[k] u_hat_k, u_hat = s0 uhb; also counts the saturated ones."""
+        if self.predict:
+            arg = self.theta.copy()
+            for row, x in zip(self._a_rows, self._uh, strict=True):
+                arg += row * (s0 * x)
+        else:
+            arg = self.xb * s0
+            arg += self.theta
+        self.sat_last = int(np.count_nonzero(np.abs(arg) > SATURATED))
+        return arg
 
     # ------------------------------------------------------------------ outputs
 
@@ -228,10 +284,10 @@ class SpikeCodingNetwork:
 
     def dense_ann_ops_per_step(self) -> int:
         """MACs of a dense recurrent ANN with the same weights evaluated every step: encoder D^T e
-        (N n_out), fast recurrence Omega_f (N^2), dendrites M^T r (N P), slow Omega_s psi (N P),
-        decoder D r (n_out N), plus N elementwise activations."""
+        (N n_out), fast recurrence Omega_f (N^2), dendrites M^T r (N P), slow Omega_s psi (N P, and
+        N per input current in predict mode), decoder D r (n_out N), plus N elementwise activations."""
         n, p, o = self.n, self.p, self.n_out
-        return n * o + n * n + 2 * n * p + o * n + n
+        return n * o + n * n + n * p + n * self.f + o * n + n
 
     # ------------------------------------------------------------------ dynamics
 
@@ -243,26 +299,45 @@ class SpikeCodingNetwork:
             acc += rows[k] * x[k]
         return acc
 
-    def step(self, u: np.ndarray | None) -> np.ndarray:
-        """Advance one dt (eq. 1-3); ``u`` is the reference if one arrived this step, else None."""
+    def step(self, u: np.ndarray | None, x: np.ndarray | Sequence[float] | None = None) -> np.ndarray:
+        """Advance one dt (eq. 1-3); ``u`` is the reference if one arrived this step, else None;
+        ``x`` (predict mode, ``n_in`` numbers): the input currents of what the edge senses."""
         o, n, p = self.n_out, self.n, self.p
         a = self.a
         # 1. learned slow drive (eq. 2's Omega_s psi), accumulated in the n_out space, and the leak
         s0 = self.s  # psi is taken at the r of the start of the step
         learned = self.learned
         self.c *= a
-        if learned:
+        psi = None
+        if self.predict:
+            # phi = [psi(r), u_hat / u_scale, x, 1], all at the step's start
+            phi = self._phi
+            np.tanh(self._dendrites(s0), out=phi[:p])
+            inv = 1.0 / self.u_scale
+            phi[p:p + o] = [s0 * y * inv for y in self._uh]
+            if self.n_in:
+                phi[p + o:p + o + self.n_in] = x
+            phi[-1] = 1.0
+            psi = phi
+            ops = self._ops_leak + self._ops_phi
+            self.dendrite_steps += p
+            self.saturated_steps += self.sat_last
+            if learned:
+                w = np.add.reduce(np.multiply(self.W, phi, out=self._wpsi), 1).tolist()  # = (W * phi).sum(axis=1)
+                dt = self.dt
+                q = self._q = [y * a + dt * v for y, v in zip(self._q, w, strict=True)]  # Q <- a Q + dt W phi
+                ops += self._ops_wphi
+            else:
+                q = self._q = [y * a for y in self._q]
+        elif learned:
             psi = self._psi
-            np.multiply(self.xb, s0, out=psi)
-            psi += self.theta
-            np.tanh(psi, out=psi)  # tanh(s0 xb + theta)
+            np.tanh(self._dendrites(s0), out=psi)  # tanh(s0 xb + theta)
             w = np.add.reduce(np.multiply(self.W, psi, out=self._wpsi), 1).tolist()  # = (W * psi).sum(axis=1)
             dt = self.dt
-            q = self._q = [x * a + dt * y for x, y in zip(self._q, w, strict=True)]  # Q <- a Q + dt W psi
+            q = self._q = [y * a + dt * v for y, v in zip(self._q, w, strict=True)]  # Q <- a Q + dt W psi
             ops = self._ops_leak + self._ops_drive
         else:
-            psi = None
-            q = self._q = [x * a for x in self._q]
+            q = self._q = [y * a for y in self._q]
             ops = self._ops_leak
         s = self.s = s0 * a
         uh = self._uh
@@ -270,7 +345,7 @@ class SpikeCodingNetwork:
         V = self.V0
         if u is not None:
             # 2. error feedback: relax V toward D^T e - mu' r with gain g
-            el = [x - s * y for x, y in zip(_finite_list(u, o), uh, strict=True)]  # e = u - u_hat
+            el = [y - s * v for y, v in zip(_finite_list(u, o), uh, strict=True)]  # e = u - u_hat
             V, target = self._materialise_with(el)
             ops += self._ops_ref
             tmp = self._tmp
@@ -283,30 +358,36 @@ class SpikeCodingNetwork:
             target *= self.g
             V += target  # V += g (target - V)
             v_live = True
-            # 3. eq. 3, factored: Omega_s += eta dt (D^T e) psi^T  <=>  W += eta dt e psi^T
+            # 3. eq. 3, factored: Omega_s += rate (D^T e) pre^T  <=>  W += rate e pre^T
             ee = 0.0
-            for x in el:
-                ee = ee + x * x
-            if ee > self.err_thr2:
+            for y in el:
+                ee = ee + y * y
+            if self.predict:
+                ops += self._learn_predict(el, ee)
+            elif ee > self.err_thr2:
                 if psi is None:
-                    psi = np.tanh(s0 * self.xb + self.theta)
+                    psi = np.tanh(self._dendrites(s0))
                     ops += 3 * p
                 lr = self.learn_rate
-                self.W += np.array([lr * x for x in el])[:, None] * psi  # np.outer, elementwise
+                self.W += np.array([lr * y for y in el])[:, None] * psi  # np.outer, elementwise
                 ops += o + 2 * o * p
                 self.weight_updates += 1
                 self.learned = True
-        elif self.rho <= 0.0 or learned:
-            # rho <= 0: the spike cap left neurons above threshold; else an exact bound on V - T
-            if self.rho > 0.0:
-                ops += 2 * o + 1
-                qq = 0.0
-                for x in q:
-                    qq = qq + x * x
-            if self.rho <= 0.0 or qq >= self.rho * self.rho:
-                V = self._materialise()
-                ops += n * o + 2 * n
-                v_live = True
+        else:
+            if self.predict:
+                self.z += self.dt * psi  # the trace of the presynaptic activity since the last reference
+                ops += 2 * self.f
+            if self.rho <= 0.0 or learned:
+                # rho <= 0: the spike cap left neurons above threshold; else an exact bound on V - T
+                if self.rho > 0.0:
+                    ops += 2 * o + 1
+                    qq = 0.0
+                    for y in q:
+                        qq = qq + y * y
+                if self.rho <= 0.0 or qq >= self.rho * self.rho:
+                    V = self._materialise()
+                    ops += n * o + 2 * n
+                    v_live = True
         # 4. greedy spiking, one neuron at a time
         fired = _NO_SPIKES
         if v_live:
@@ -319,17 +400,19 @@ class SpikeCodingNetwork:
             if self.max_spikes > 0 and diff[i] > 0.0:
                 fired_l: list[int] = []
                 M, G, cols, mu_c, rb, xb = self.M, self.G, self._cols, self.mu_c, self.rb, self.xb
+                hold = not self.predict  # predict: the dendrites read u_hat, M^T r is not kept
                 Tb = self._T_block  # T with +inf at the neurons that fired this step (refractory)
                 cap = self.max_spikes
                 inv = 1.0 / s  # a spike adds 1 to r = s rb
                 while True:
                     rb[i] += inv
-                    xb += inv * M[i]
-                    uh = [x + inv * y for x, y in zip(uh, cols[i], strict=True)]  # uhb += inv D[:, i]
+                    if hold:
+                        xb += inv * M[i]
+                    uh = [y + inv * v for y, v in zip(uh, cols[i], strict=True)]  # uhb += inv D[:, i]
                     V -= G[i]  # Omega_f[:, i] = D^T D_i + mu' e_i
                     V[i] -= mu_c
                     Tb[i] = math.inf
-                    ops += 2 + p + o + n
+                    ops += 2 + (p if hold else 0) + o + n
                     fired_l.append(i)
                     if len(fired_l) >= cap:
                         break
@@ -348,10 +431,17 @@ class SpikeCodingNetwork:
             diff /= self.d_norm
             self.rho = min(float(np.minimum.reduce(diff)), self._rho_T)
             ops += 4 * n
+        if not self.predict:
+            # hold: the dendrites' saturation, evaluated where r changed (a live step); a quiet
+            # step's r only decays by a(< 1e-4 relative), so it repeats the last count
+            if v_live and psi is None:
+                self._dendrites(s0)
+            self.dendrite_steps += p
+            self.saturated_steps += self.sat_last
         if s < _RENORM_BELOW:
             self.rb *= s
             self.xb *= s
-            uh = [x * s for x in uh]
+            uh = [y * s for y in uh]
             s = self.s = 1.0
             ops += n + p + o
         self._uh = uh
@@ -362,7 +452,31 @@ class SpikeCodingNetwork:
         self.spikes_total += k
         self.ops_last_step = ops
         self.ops_total += ops
-        return np.array([s * x for x in uh])
+        return np.array([s * y for y in uh])
+
+    def _learn_predict(self, el: list[float], ee: float) -> int:
+        """Eq. 3 in predict mode at a reference step: normalised least mean squares on the trace z,
+        ``W <- (1 - learn_decay) W + learn_gain e' z^T / |z|^2``, with e' = e clipped to
+        `LEARN_CLIP` thresholds; only when |e| > error_threshold. Resets the trace. Returns the ops."""
+        z = self.z
+        ops = 0
+        if ee > self.err_thr2:
+            zz = float(np.add.reduce(np.multiply(z, z)[None, :], 1)[0])  # |z|^2 (the batch's row sums)
+            ops += 2 * self.f + 1
+            if zz > 0.0:
+                k = self.learn_gain / zz
+                if ee > self._clip2:
+                    k = k * (self._clip / math.sqrt(ee))  # e' = e (clip / |e|)
+                    ops += 3
+                if self.learn_decay:
+                    self.W *= self._keep
+                    ops += self.n_out * self.f
+                self.W += np.array([k * y for y in el])[:, None] * z  # np.outer, elementwise
+                ops += self.n_out + 2 * self.n_out * self.f
+                self.weight_updates += 1
+                self.learned = self.learned or self.learn_gain > 0.0
+        z[:] = 0.0
+        return ops
 
     def _materialise(self) -> np.ndarray:
         """V = c V0 + D^T Q as a fresh array (the caller counts the ops)."""
@@ -391,9 +505,12 @@ class SpikeCodingNetwork:
 
     # ------------------------------------------------------------------ checkpoints
 
-    _ARRAYS = ("D", "M", "theta", "rb", "xb", "uhb", "V0", "Q", "W")
+    _ARRAYS = ("D", "M", "theta", "A", "rb", "xb", "uhb", "V0", "Q", "W", "z")
     _SCALARS = ("s", "c", "rho")
-    _COUNTERS = ("steps", "spikes_total", "spikes_last_step", "weight_updates", "ops_total", "ops_last_step")
+    _COUNTERS = ("steps", "spikes_total", "spikes_last_step", "weight_updates", "ops_total", "ops_last_step",
+                 "dendrite_steps", "saturated_steps", "sat_last")
+    # absent from older checkpoints
+    _SINCE = {"A": None, "z": None, "dendrite_steps": 0, "saturated_steps": 0, "sat_last": 0}
 
     def state_dict(self) -> dict[str, np.ndarray | int | float]:
         """Everything needed to resume bit-identically (weights, lazy r / V state, counters)."""
@@ -406,6 +523,8 @@ class SpikeCodingNetwork:
 
     def load_state_dict(self, d: dict[str, np.ndarray | int | float]) -> None:
         for k in self._ARRAYS:
+            if k not in d and k in self._SINCE:
+                continue
             arr = np.array(d[k], dtype=float)
             if arr.shape != getattr(self, k).shape:
                 raise ValueError(f"state_dict[{k!r}]: shape {arr.shape} != {getattr(self, k).shape}")
@@ -413,45 +532,70 @@ class SpikeCodingNetwork:
         for k in self._SCALARS:
             setattr(self, k, float(d[k]))  # type: ignore[arg-type]
         for k in self._COUNTERS:
-            setattr(self, k, int(d[k]))  # type: ignore[call-overload]
+            setattr(self, k, int(d.get(k, self._SINCE.get(k, 0))))  # type: ignore[call-overload]
         self.learned = bool(d["learned"])
         self.fired_last_step = np.array(d.get("fired_last_step", []), dtype=np.int64)
         self._derive()  # derived from D
 
 
 class LiteralSpikeCodingNetwork:
-    """Slow reference of the same discretisation: explicit r, V, psi, full N x P Omega_s each step."""
+    """Slow reference of the same discretisation: explicit r, V, psi, full N x P (N x F) Omega_s each step."""
 
     def __init__(self, params: SNN, dt: float, n_out: int = 3, seed: int | Sequence[int] = 0,
-                 max_spikes_per_step: int | None = None, literal_costs: bool = False) -> None:
+                 max_spikes_per_step: int | None = None, literal_costs: bool = False, n_in: int = 0,
+                 u_scale: float = 1.0) -> None:
         self.params, self.dt = params, float(dt)
+        self.predict = params.mode == "predict"
+        self.n_in, self.u_scale = (n_in, u_scale) if self.predict else (0, 1.0)
         n = params.neurons
-        self.D, self.M, self.theta = _draw(params, n_out, seed)
+        self.D, self.M, self.theta, _ = _draw(params, n_out, seed, self.u_scale)
         nu_c, mu_c = _costs(params, dt, literal_costs)
         self.mu_c = mu_c
+        self.threshold = _threshold(params, n_out)
         self.T = np.array([(self.D[:, i] @ self.D[:, i] + nu_c + mu_c) / 2 for i in range(n)])
         self.Omega_f = self.D.T @ self.D + mu_c * np.eye(n)
-        self.Omega_s = np.zeros((n, params.dendrites))
+        f = params.dendrites + (n_out + self.n_in + 1 if self.predict else 0)
+        self.Omega_s = np.zeros((n, f))
+        self.z = np.zeros(f)
         self.r = np.zeros(n)
         self.V = np.zeros(n)
         self.u_hat = np.zeros(n_out)
         self.max_spikes = n if max_spikes_per_step is None else int(max_spikes_per_step)
         self.spikes_total = 0
         self.weight_updates = 0
+        self.saturated_steps = 0
 
-    def step(self, u: np.ndarray | None) -> np.ndarray:
-        a = math.exp(-self.params.lam * self.dt)
-        psi = np.tanh(self.M.T @ self.r + self.theta)
-        self.V = a * self.V + self.dt * (self.Omega_s @ psi)  # eq. 2: leak + slow drive
+    def step(self, u: np.ndarray | None, x: np.ndarray | Sequence[float] | None = None) -> np.ndarray:
+        p = self.params
+        a = math.exp(-p.lam * self.dt)
+        arg = self.M.T @ self.r + self.theta
+        self.saturated_steps += int(np.sum(np.abs(arg) > SATURATED))
+        psi = np.tanh(arg)
+        if self.predict:  # the slow connections' inputs: dendrites, the decoded rates, the senses, a bias
+            phi = np.concatenate([psi, self.D @ self.r / self.u_scale, np.asarray(x, float).reshape(-1)[:self.n_in],
+                                  [1.0]])
+        else:
+            phi = psi
+        self.V = a * self.V + self.dt * (self.Omega_s @ phi)  # eq. 2: leak + slow drive
         self.r = a * self.r  # r' = -lam r between spikes
         self.u_hat = self.D @ self.r
         if u is not None:
             e = np.asarray(u, dtype=float) - self.u_hat
-            g = 1.0 - math.exp(-self.params.k * self.dt)
+            g = 1.0 - math.exp(-p.k * self.dt)
             self.V = self.V + g * (self.D.T @ e - self.mu_c * self.r - self.V)  # eq. 2: k D^T e
-            if np.linalg.norm(e) > self.params.error_threshold:  # eq. 3
-                self.Omega_s += self.params.eta * self.dt * np.outer(self.D.T @ e, psi)
-                self.weight_updates += 1
+            if np.linalg.norm(e) > self.threshold:  # eq. 3
+                if not self.predict:
+                    self.Omega_s += p.eta * self.dt * np.outer(self.D.T @ e, psi)
+                    self.weight_updates += 1
+                elif self.z @ self.z > 0:
+                    clip = LEARN_CLIP * self.threshold
+                    e = e * min(1.0, clip / np.linalg.norm(e))
+                    self.Omega_s = (1 - p.learn_decay) * self.Omega_s + (
+                        p.learn_gain / (self.z @ self.z) * np.outer(self.D.T @ e, self.z))
+                    self.weight_updates += 1
+            self.z = np.zeros_like(self.z)
+        elif self.predict:
+            self.z = self.z + self.dt * phi
         fired = np.zeros(len(self.T), dtype=bool)  # one spike per neuron per step
         for _ in range(self.max_spikes):
             i = int(np.argmax(np.where(fired, -np.inf, self.V - self.T)))

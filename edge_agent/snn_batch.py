@@ -38,7 +38,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from common.scenario import SNN
-from edge_agent.snn import _RENORM_BELOW, SpikeCodingNetwork, _costs, _draw
+from edge_agent.snn import _RENORM_BELOW, LEARN_CLIP, SATURATED, SpikeCodingNetwork, _costs, _draw, _threshold
 
 
 class SpikeCodingNetworkBatch:
@@ -49,7 +49,7 @@ class SpikeCodingNetworkBatch:
 
     def __init__(self, params: SNN, dt: float, seeds: Sequence[int | Sequence[int]], n_out: int = 3,
                  max_spikes_per_step: int | None = None, literal_costs: bool = False,
-                 store_fast_weights: bool | str = "auto") -> None:
+                 store_fast_weights: bool | str = "auto", n_in: int = 0, u_scale: float = 1.0) -> None:
         if dt <= 0:
             raise ValueError(f"dt: must be > 0 (got {dt})")
         if n_out < 1:
@@ -57,14 +57,17 @@ class SpikeCodingNetworkBatch:
         if len(seeds) < 1:
             raise ValueError("seeds: need at least one network")
         self.params, self.dt, self.n_out = params, float(dt), int(n_out)
+        self.predict = params.mode == "predict"
+        self.n_in, self.u_scale = (int(n_in), float(u_scale)) if self.predict else (0, 1.0)
         self.m = len(seeds)
         n = self.n = params.neurons
         p = self.p = params.dendrites
         self.literal_costs = literal_costs
-        drawn = [_draw(params, n_out, s) for s in seeds]
-        self.D = np.stack([d for d, _, _ in drawn])  # (M, n_out, N)
-        self.Mden = np.stack([m for _, m, _ in drawn])  # (M, N, P): the dendritic matrices M
-        self.theta = np.stack([t for _, _, t in drawn])  # (M, P)
+        drawn = [_draw(params, n_out, s, self.u_scale) for s in seeds]
+        self.D = np.stack([d for d, _, _, _ in drawn])  # (M, n_out, N)
+        self.Mden = np.stack([m for _, m, _, _ in drawn])  # (M, N, P): the dendritic matrices M
+        self.theta = np.stack([t for _, _, t, _ in drawn])  # (M, P)
+        self.A = np.stack([a for _, _, _, a in drawn])  # (M, n_out, P) predict / (M, 0, P) hold
         self.nu_c, self.mu_c = _costs(params, dt, literal_costs)
         if store_fast_weights == "auto":
             store_fast_weights = self.m * n * n * 8 <= self.FAST_WEIGHTS_BUDGET
@@ -74,7 +77,12 @@ class SpikeCodingNetworkBatch:
         self.a = math.exp(-params.lam * dt)
         self.g = 1.0 - math.exp(-params.k * dt)
         self.learn_rate = params.eta * dt
-        self.err_thr2 = params.error_threshold ** 2
+        thr = _threshold(params, n_out)
+        self.err_thr2 = thr ** 2
+        self.learn_gain, self.learn_decay = params.learn_gain, params.learn_decay
+        self._keep = 1.0 - params.learn_decay
+        self._clip = LEARN_CLIP * thr
+        self._clip2 = self._clip * self._clip
         self.max_spikes = n if max_spikes_per_step is None else int(max_spikes_per_step)
         mm = self.m
         self.s = np.ones(mm)
@@ -85,8 +93,13 @@ class SpikeCodingNetworkBatch:
         self.V0 = np.zeros((mm, n))
         self.Q = np.zeros((mm, n_out))
         self.rho = (self.T / self.d_norm).min(axis=1)
-        self.W = np.zeros((mm, n_out, p))
+        f = self.f = p + (n_out + self.n_in + 1 if self.predict else 0)
+        self.W = np.zeros((mm, n_out, f))
+        self.z = np.zeros((mm, f))
         self.learned = np.zeros(mm, dtype=bool)
+        self.dendrite_steps = np.zeros(mm, dtype=np.int64)
+        self.saturated_steps = np.zeros(mm, dtype=np.int64)
+        self.sat_last = np.zeros(mm, dtype=np.int64)
         self.steps = 0
         self.spikes_total = np.zeros(mm, dtype=np.int64)
         self.spikes_last_step = np.zeros(mm, dtype=np.int64)
@@ -129,9 +142,11 @@ class SpikeCodingNetworkBatch:
         first = nets[0]
         for net in nets[1:]:
             if net.params != first.params or net.dt != first.dt or net.n_out != first.n_out or (
-                    net.max_spikes != first.max_spikes or (net.nu_c, net.mu_c) != (first.nu_c, first.mu_c)):
+                    net.max_spikes != first.max_spikes or (net.nu_c, net.mu_c) != (first.nu_c, first.mu_c)) or (
+                    (net.n_in, net.u_scale) != (first.n_in, first.u_scale)):
                 raise ValueError("from_networks: the networks must share params, dt, n_out and costs")
-        batch = cls(first.params, first.dt, [0] * len(nets), first.n_out, first.max_spikes, **kwargs)
+        batch = cls(first.params, first.dt, [0] * len(nets), first.n_out, first.max_spikes, n_in=first.n_in,
+                    u_scale=first.u_scale, **kwargs)
         batch.nu_c, batch.mu_c = first.nu_c, first.mu_c  # literal or scaled costs, as the networks have
         for m, net in enumerate(nets):
             batch.load_state_dict(m, net.state_dict())
@@ -140,22 +155,26 @@ class SpikeCodingNetworkBatch:
     def state_dict(self, m: int) -> dict[str, np.ndarray | int | float]:
         """Row ``m`` as a `SpikeCodingNetwork.state_dict` (load it into a single network to resume)."""
         d: dict[str, np.ndarray | int | float] = {
-            "D": self.D[m].copy(), "M": self.Mden[m].copy(), "theta": self.theta[m].copy(),
+            "D": self.D[m].copy(), "M": self.Mden[m].copy(), "theta": self.theta[m].copy(), "A": self.A[m].copy(),
             "rb": self.rb[m].copy(), "xb": self.xb[m].copy(), "uhb": self.uhb[m].copy(),
-            "V0": self.V0[m].copy(), "Q": self.Q[m].copy(), "W": self.W[m].copy(),
+            "V0": self.V0[m].copy(), "Q": self.Q[m].copy(), "W": self.W[m].copy(), "z": self.z[m].copy(),
             "s": float(self.s[m]), "c": float(self.c[m]), "rho": float(self.rho[m]),
             "steps": int(self.steps), "spikes_total": int(self.spikes_total[m]),
             "spikes_last_step": int(self.spikes_last_step[m]), "weight_updates": int(self.weight_updates[m]),
             "ops_total": int(self.ops_total[m]), "ops_last_step": int(self.ops_last_step[m]),
             "learned": int(self.learned[m]), "fired_last_step": self.fired(m),
+            "dendrite_steps": int(self.dendrite_steps[m]), "saturated_steps": int(self.saturated_steps[m]),
+            "sat_last": int(self.sat_last[m]),
         }
         return d
 
     def load_state_dict(self, m: int, d: dict[str, np.ndarray | int | float]) -> None:
         """Set row ``m`` from a `SpikeCodingNetwork.state_dict` (its step counter must match the batch's
         unless the batch has not stepped yet)."""
-        for key, arr_name in (("D", "D"), ("M", "Mden"), ("theta", "theta"), ("rb", "rb"), ("xb", "xb"),
-                              ("uhb", "uhb"), ("V0", "V0"), ("Q", "Q"), ("W", "W")):
+        for key, arr_name in (("D", "D"), ("M", "Mden"), ("theta", "theta"), ("A", "A"), ("rb", "rb"),
+                              ("xb", "xb"), ("uhb", "uhb"), ("V0", "V0"), ("Q", "Q"), ("W", "W"), ("z", "z")):
+            if key not in d and key in SpikeCodingNetwork._SINCE:
+                continue
             arr = np.array(d[key], dtype=float)
             target = getattr(self, arr_name)
             if arr.shape != target.shape[1:]:
@@ -163,15 +182,17 @@ class SpikeCodingNetworkBatch:
             target[m] = arr
         for key in ("s", "c", "rho"):
             getattr(self, key)[m] = float(d[key])  # type: ignore[arg-type]
-        for key in ("spikes_total", "spikes_last_step", "weight_updates", "ops_total", "ops_last_step"):
-            getattr(self, key)[m] = int(d[key])  # type: ignore[call-overload]
+        for key in ("spikes_total", "spikes_last_step", "weight_updates", "ops_total", "ops_last_step",
+                    "dendrite_steps", "saturated_steps", "sat_last"):
+            getattr(self, key)[m] = int(d.get(key, 0))  # type: ignore[call-overload]
         self.learned[m] = bool(d["learned"])
         self.steps = int(d["steps"])  # type: ignore[call-overload]
         self._derive_row(m)
 
     def network(self, m: int) -> SpikeCodingNetwork:
         """A standalone `SpikeCodingNetwork` with row ``m``'s weights and state."""
-        net = SpikeCodingNetwork(self.params, self.dt, self.n_out, seed=0, max_spikes_per_step=self.max_spikes)
+        net = SpikeCodingNetwork(self.params, self.dt, self.n_out, seed=0, max_spikes_per_step=self.max_spikes,
+                                 n_in=self.n_in, u_scale=self.u_scale)
         net.nu_c, net.mu_c = self.nu_c, self.mu_c
         net.load_state_dict(self.state_dict(m))
         return net
@@ -190,7 +211,7 @@ class SpikeCodingNetworkBatch:
 
     def dense_ann_ops_per_step(self) -> int:
         n, p, o = self.n, self.p, self.n_out
-        return n * o + n * n + 2 * n * p + o * n + n
+        return n * o + n * n + n * p + n * self.f + o * n + n
 
     # ------------------------------------------------------------------ dynamics
 
@@ -206,11 +227,26 @@ class SpikeCodingNetworkBatch:
         """``idx`` (sorted row indices) as a slice when it is every row: views instead of copies."""
         return slice(None) if idx.size == self.m else idx
 
-    def step(self, u: np.ndarray | None = None, mask: np.ndarray | None = None) -> np.ndarray:
+    def _dendrites(self, rows: np.ndarray | slice, s0: np.ndarray) -> np.ndarray:
+        """The dendrites' input of the given rows at the r of the step's start (as the single
+        network's `_dendrites`), and their saturated counts into ``sat_last``."""
+        if self.predict:
+            arg = self.theta[rows].copy()
+            for k in range(self.n_out):
+                arg += self.A[rows, k, :] * (s0[rows] * self.uhb[rows, k])[:, None]
+        else:
+            arg = self.xb[rows] * s0[rows, None]
+            arg += self.theta[rows]
+        self.sat_last[rows] = np.count_nonzero(np.abs(arg) > SATURATED, axis=1)
+        return arg
+
+    def step(self, u: np.ndarray | None = None, mask: np.ndarray | None = None,
+             x: np.ndarray | None = None) -> np.ndarray:
         """Advance every network by one dt. ``u`` (M, n_out): the references; ``mask`` (M,) bool:
         which rows got one this step (default: every row if ``u`` is given, none if it is None).
-        Rows outside ``mask`` ignore their ``u`` (may be NaN). Returns u_hat (M, n_out)."""
-        o, n, p, mm = self.n_out, self.n, self.p, self.m
+        Rows outside ``mask`` ignore their ``u`` (may be NaN). ``x`` (M, n_in): predict mode's input
+        currents. Returns u_hat (M, n_out)."""
+        o, n, p, mm, f = self.n_out, self.n, self.p, self.m, self.f
         ops = np.zeros(mm, dtype=np.int64)
         if u is not None:
             u = np.asarray(u, dtype=float)
@@ -229,19 +265,32 @@ class SpikeCodingNetworkBatch:
         L = np.flatnonzero(learned0)
         Ls = self._sel(L)
         s0 = self.s.copy()
+        every = slice(None)
         # 1. learned slow drive and the leak
-        psi = np.empty((mm, p)) if L.size else None
-        if L.size:
-            psi[Ls] = np.tanh(s0[Ls, None] * self.xb[Ls] + self.theta[Ls])
-            ops[Ls] += 3 * p
+        if self.predict:
+            psi = np.empty((mm, f))  # phi = [psi(r), u_hat / u_scale, x, 1]
+            psi[:, :p] = np.tanh(self._dendrites(every, s0))
+            psi[:, p:p + o] = (s0[:, None] * self.uhb) * (1.0 / self.u_scale)
+            if self.n_in:
+                psi[:, p + o:p + o + self.n_in] = x
+            psi[:, -1] = 1.0
+            ops += 2 * o + 2 * o * p + p
+            self.dendrite_steps += p
+            self.saturated_steps += self.sat_last
+        else:
+            psi = np.empty((mm, p)) if L.size else None
+            if L.size:
+                psi[Ls] = np.tanh(self._dendrites(Ls, s0))
+                ops[Ls] += 3 * p
         self.c *= self.a
         self.Q *= self.a
         ops += 1 + o
         if L.size:
             self.Q[Ls] += self.dt * (self.W[Ls] * psi[Ls][:, None, :]).sum(axis=-1)
-            ops[Ls] += o * p + 2 * o
+            ops[Ls] += (2 * o * f + 2 * o) if self.predict else (o * p + 2 * o)
         self.s *= self.a
         ops += 1
+        need = np.zeros(0, dtype=np.intp)
         # 2-3. reference rows: error feedback and learning
         if R.size:
             R = self._sel(R)
@@ -260,19 +309,28 @@ class SpikeCodingNetworkBatch:
             for k in range(o):
                 ee = ee + e[:, k] * e[:, k]
             upd = ee > self.err_thr2
-            U = np.flatnonzero(ref)[upd]
-            if U.size:
-                U = self._sel(U)
-                if psi is None:
-                    psi = np.empty((mm, p))
-                need = U[~learned0[U]] if isinstance(U, np.ndarray) else np.flatnonzero(~learned0)
-                if need.size:
-                    psi[need] = np.tanh(s0[need, None] * self.xb[need] + self.theta[need])
-                    ops[need] += 3 * p
-                self.W[U] += (self.learn_rate * e[upd])[:, :, None] * psi[U][:, None, :]
-                ops[U] += o + 2 * o * p
-                self.weight_updates[U] += 1
-                self.learned[U] = True
+            if self.predict:
+                self._learn_predict(np.flatnonzero(ref), e, ee, upd, ops)
+            else:
+                U = np.flatnonzero(ref)[upd]
+                if U.size:
+                    U = self._sel(U)
+                    if psi is None:
+                        psi = np.empty((mm, p))
+                    need = U[~learned0[U]] if isinstance(U, np.ndarray) else np.flatnonzero(~learned0)
+                    if need.size:
+                        psi[need] = np.tanh(self._dendrites(need, s0))
+                        ops[need] += 3 * p
+                    self.W[U] += (self.learn_rate * e[upd])[:, :, None] * psi[U][:, None, :]
+                    ops[U] += o + 2 * o * p
+                    self.weight_updates[U] += 1
+                    self.learned[U] = True
+        if self.predict:
+            quiet = np.flatnonzero(~ref)
+            if quiet.size:
+                quiet = self._sel(quiet)
+                self.z[quiet] += self.dt * psi[quiet]  # the presynaptic trace since the last reference
+                ops[quiet] += 2 * f
         # other rows: materialise when a spike is possible (exact bound) or the cap left one pending
         cand = ~ref & ((self.rho <= 0.0) | learned0)
         mat = np.zeros(mm, dtype=bool)
@@ -290,13 +348,15 @@ class SpikeCodingNetworkBatch:
                 VX += self._dtx(X, self.Q[X])
                 self.V0[X] = VX
                 ops[X] += n * o + 2 * n
-        live = self._sel(np.flatnonzero(ref | mat))
+        live_mask = ref | mat
+        live = self._sel(np.flatnonzero(live_mask))
         n_live = mm if isinstance(live, slice) else live.size
         # 4. greedy spiking, one neuron per network at a time
         rows_log: list[np.ndarray] = []
         neurons_log: list[np.ndarray] = []
         if n_live:
             T = self.T
+            hold = not self.predict  # predict: the dendrites read u_hat, M^T r is not kept
             if self.max_spikes > 0:
                 diff = self.V0[live] - T[live]
                 i = diff.argmax(axis=1)
@@ -309,7 +369,8 @@ class SpikeCodingNetworkBatch:
                 while act.size:
                     inv = 1.0 / self.s[act]
                     self.rb[act, i] += inv
-                    self.xb[act] += inv[:, None] * self.Mden[act, i]
+                    if hold:
+                        self.xb[act] += inv[:, None] * self.Mden[act, i]
                     self.uhb[act] += inv[:, None] * self.D[act, :, i]
                     if self.G is not None:
                         self.V0[act] -= self.G[act, i]  # D^T D_i
@@ -317,7 +378,7 @@ class SpikeCodingNetworkBatch:
                         self.V0[act] -= self._dtx(act, self.D[act, :, i])  # the same sums, formed on the fly
                     self.V0[act, i] -= self.mu_c
                     Tb[act, i] = np.inf
-                    ops[act] += 2 + p + o + n
+                    ops[act] += 2 + (p if hold else 0) + o + n
                     rows_log.append(act)
                     neurons_log.append(i)
                     count += 1  # every row still in the loop has fired `count` spikes this step
@@ -335,6 +396,15 @@ class SpikeCodingNetworkBatch:
             self.Q[live] = 0.0
             self.rho[live] = (np.minimum(T[live], T[live] - self.V0[live]) / self.d_norm[live]).min(axis=1)
             ops[live] += 4 * n
+        if not self.predict:
+            # hold: saturation evaluated where r changed (as the single network)
+            done = learned0.copy()
+            done[need] = True
+            again = np.flatnonzero(live_mask & ~done)
+            if again.size:
+                self._dendrites(again, s0)
+            self.dendrite_steps += p
+            self.saturated_steps += self.sat_last
         small = np.flatnonzero(self.s < _RENORM_BELOW)
         if small.size:
             sc = self.s[small, None]
@@ -357,3 +427,30 @@ class SpikeCodingNetworkBatch:
         self.ops_last_step = ops
         self.ops_total += ops
         return self.s[:, None] * self.uhb
+
+    def _learn_predict(self, rows: np.ndarray, e: np.ndarray, ee: np.ndarray, upd: np.ndarray,
+                       ops: np.ndarray) -> None:
+        """Predict mode's eq. 3 for the reference ``rows`` (e, ee, upd: theirs), as the single
+        network's `_learn_predict`; resets their traces."""
+        o, f = self.n_out, self.f
+        U = rows[upd]
+        if U.size:
+            zu = self.z[U]
+            zz = (zu * zu).sum(axis=1)
+            ops[U] += 2 * f + 1
+            pos = zz > 0.0
+            V, eV, eeV, zzV = U[pos], e[upd][pos], ee[upd][pos], zz[pos]
+            if V.size:
+                k = self.learn_gain / zzV
+                big = eeV > self._clip2
+                k[big] = k[big] * (self._clip / np.sqrt(eeV[big]))
+                ops[V[big]] += 3
+                if self.learn_decay:
+                    self.W[V] *= self._keep
+                    ops[V] += o * f
+                self.W[V] += (k[:, None] * eV)[:, :, None] * self.z[V][:, None, :]
+                ops[V] += o + 2 * o * f
+                self.weight_updates[V] += 1
+                if self.learn_gain > 0.0:
+                    self.learned[V] = True
+        self.z[rows] = 0.0

@@ -13,8 +13,10 @@ from edge_agent.snn import LiteralSpikeCodingNetwork, SpikeCodingNetwork
 DT = 0.01
 # Tables 3 and 5 with the decoder scales of deploy15.toml / flock6.toml (spelled out so these tests
 # do not move when a scenario file is edited)
-TABLE3 = SNN(neurons=100, dendrites=30, mu=1e-4, lam=1e-4, nu=1e-4, k=500.0, eta=0.01, decoder_scale=0.002)
-TABLE5 = SNN(neurons=150, dendrites=30, mu=1e-3, lam=5e-3, nu=1e-3, k=500.0, eta=0.001, decoder_scale=0.003)
+TABLE3 = SNN(neurons=100, dendrites=30, mu=1e-4, lam=1e-4, nu=1e-4, k=500.0, eta=0.01, decoder_scale=0.002,
+             error_threshold=0.05)
+TABLE5 = SNN(neurons=150, dendrites=30, mu=1e-3, lam=5e-3, nu=1e-3, k=500.0, eta=0.001, decoder_scale=0.003,
+             error_threshold=0.05)
 
 
 def paper_sent(k: int) -> bool:
@@ -176,3 +178,33 @@ def test_rejects_bad_reference() -> None:
         net.step(np.array([0.0, np.nan, 0.0]))
     with pytest.raises(ValueError):
         net.step(np.zeros(2))
+
+
+PREDICT = dataclasses.replace(TABLE5, mode="predict", error_threshold=None)
+
+
+def sensed_signal(k: int) -> np.ndarray:
+    """A velocity-like input current, smooth and bounded."""
+    t = k * DT
+    return np.array([0.6 * np.cos(0.9 * t), -0.3 * np.sin(0.5 * t), 0.2 * np.cos(1.7 * t)])
+
+
+@pytest.mark.parametrize("params", [PREDICT, dataclasses.replace(PREDICT, learn_decay=0.0, learn_gain=1.5)])
+def test_fast_matches_literal_predict(params: SNN) -> None:
+    """predict mode: the fast core against the literal one (full M = D^T A, Omega_s over phi, the trace)."""
+    fast = SpikeCodingNetwork(params, DT, seed=3, n_in=3, u_scale=5.0)
+    slow = LiteralSpikeCodingNetwork(params, DT, seed=3, n_in=3, u_scale=5.0)
+    between = 0
+    for k in range(600):
+        u = signal(k) if (k < 50 or k % 10 == 0) else None
+        x = sensed_signal(k)
+        before = fast.spikes_total
+        np.testing.assert_allclose(fast.step(u, x), slow.step(u, x), rtol=0, atol=1e-9)
+        between += u is None and fast.spikes_total > before
+    assert fast.spikes_total == slow.spikes_total
+    assert fast.weight_updates == slow.weight_updates > 0
+    assert fast.saturated_steps == slow.saturated_steps
+    assert between > 0  # the learned drive moved the output between references
+    np.testing.assert_allclose(fast.r, slow.r, atol=1e-9)
+    np.testing.assert_allclose(fast.V, slow.V, atol=1e-9)
+    np.testing.assert_allclose(fast.Omega_s, slow.Omega_s, atol=1e-9)

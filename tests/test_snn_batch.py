@@ -12,13 +12,25 @@ from edge_agent.snn import SpikeCodingNetwork
 from edge_agent.snn_batch import SpikeCodingNetworkBatch
 
 DT = 0.01
-TABLE3 = SNN(neurons=100, dendrites=30, mu=1e-4, lam=1e-4, nu=1e-4, k=500.0, eta=0.01, decoder_scale=0.002)
-TABLE5 = SNN(neurons=150, dendrites=30, mu=1e-3, lam=5e-3, nu=1e-3, k=500.0, eta=0.001, decoder_scale=0.003)
+TABLE3 = SNN(neurons=100, dendrites=30, mu=1e-4, lam=1e-4, nu=1e-4, k=500.0, eta=0.01, decoder_scale=0.002,
+             error_threshold=0.05)
+TABLE5 = SNN(neurons=150, dendrites=30, mu=1e-3, lam=5e-3, nu=1e-3, k=500.0, eta=0.001, decoder_scale=0.003,
+             error_threshold=0.05)
 # strong learning (the slow drive alone fires spikes), a fast leak (renormalisation of the lazy r scale)
 WILD = dataclasses.replace(TABLE5, eta=200.0, error_threshold=0.01, lam=30.0, mu=0.5, dendrite_scale=0.05)
 
-STATE = ("D", "M", "theta", "rb", "xb", "uhb", "V0", "Q", "W", "s", "c", "rho", "steps", "spikes_total",
-         "spikes_last_step", "weight_updates", "ops_total", "ops_last_step", "learned", "fired_last_step")
+# predict mode: the learned dynamics with and without decay, an error clip that binds often
+PREDICT = dataclasses.replace(TABLE5, mode="predict", error_threshold=None)
+PREDICT_WILD = dataclasses.replace(PREDICT, learn_gain=1.5, learn_decay=0.0, lam=30.0, mu=0.5)
+
+STATE = ("D", "M", "theta", "A", "rb", "xb", "uhb", "V0", "Q", "W", "z", "s", "c", "rho", "steps", "spikes_total",
+         "spikes_last_step", "weight_updates", "ops_total", "ops_last_step", "learned", "fired_last_step",
+         "dendrite_steps", "saturated_steps", "sat_last")
+
+
+def sensed(k: int, m: int) -> np.ndarray:
+    t = k * DT
+    return np.array([0.6 * np.cos(0.9 * t + m), -0.3 * np.sin(0.5 * t), 0.2 * np.cos(1.7 * t + 0.2 * m)])
 
 
 def signal(k: int, m: int) -> np.ndarray:
@@ -34,12 +46,14 @@ def _compare(nets: list[SpikeCodingNetwork], batch: SpikeCodingNetworkBatch) -> 
 
 
 @pytest.mark.parametrize("params,cap,store", [(TABLE5, None, True), (TABLE3, None, True), (WILD, None, True),
-                                              (TABLE5, 2, True), (TABLE5, None, False), (WILD, None, False)])
+                                              (TABLE5, 2, True), (TABLE5, None, False), (WILD, None, False),
+                                              (PREDICT, None, True), (PREDICT_WILD, None, False), (PREDICT, 3, True)])
 def test_batch_equals_separate_networks_bit_for_bit(params: SNN, cap: int | None, store: bool) -> None:
     m_count, steps = 7, 500
     seeds = [[11, 3, m] for m in range(m_count)]
-    nets = [SpikeCodingNetwork(params, DT, seed=s, max_spikes_per_step=cap) for s in seeds]
-    batch = SpikeCodingNetworkBatch(params, DT, seeds, max_spikes_per_step=cap, store_fast_weights=store)
+    nets = [SpikeCodingNetwork(params, DT, seed=s, max_spikes_per_step=cap, n_in=3, u_scale=5.0) for s in seeds]
+    batch = SpikeCodingNetworkBatch(params, DT, seeds, max_spikes_per_step=cap, store_fast_weights=store, n_in=3,
+                                    u_scale=5.0)
     assert (batch.G is not None) == store
     rng = np.random.default_rng(0)
     spikes_between = 0
@@ -47,8 +61,9 @@ def test_batch_equals_separate_networks_bit_for_bit(params: SNN, cap: int | None
         # the paper's schedule for most rows, random drops (a lossy link) for the others
         got = np.array([(k < 50 or k % 5 == 0) if m < 4 else rng.random() < 0.3 for m in range(m_count)])
         u = np.array([signal(k, m) if got[m] else np.full(3, np.nan) for m in range(m_count)])
-        expect = np.array([net.step(u[m] if got[m] else None) for m, net in enumerate(nets)])
-        out = batch.step(u, got)
+        x = np.array([sensed(k, m) for m in range(m_count)])
+        expect = np.array([net.step(u[m] if got[m] else None, x[m]) for m, net in enumerate(nets)])
+        out = batch.step(u, got, x)
         assert np.array_equal(out, expect), k
         assert np.array_equal(batch.spikes_last_step, [net.spikes_last_step for net in nets])
         for m, net in enumerate(nets):
@@ -58,7 +73,7 @@ def test_batch_equals_separate_networks_bit_for_bit(params: SNN, cap: int | None
             _compare(nets, batch)
     _compare(nets, batch)
     assert batch.weight_updates.min() > 0 and batch.spikes_total.min() > 0
-    if params is WILD:
+    if params in (WILD, PREDICT, PREDICT_WILD):
         assert spikes_between > 0  # the slow drive alone made neurons fire between references
     if cap is not None:
         assert batch.spikes_last_step.max() <= cap
