@@ -66,7 +66,7 @@ def main() -> None:
                                      if keys else state)
         return core
 
-    # edge_agent/snn.py state: learned slow weights W (Omega_s = D^T W) and the `learned` flag;
+    # common/snn.py state: learned slow weights W (Omega_s = D^T W) and the `learned` flag;
     # filtered rates r = s * rb (with M^T r = s * xb and u_hat = s * uhb) and the membrane
     # V = c * V0 + D^T Q; D, M, theta are fixed by the seed (the same in a fresh network)
     weight_keys = {"W", "learned"}

@@ -1,4 +1,4 @@
-"""How well the edge SNN (edge_agent/snn.py, eq. 1-3) reproduces the cloud's control u, and at what cost.
+"""How well the edge SNN (common/snn.py, eq. 1-3) reproduces the cloud's control u, and at what cost.
 
 Test signals: the cloud's PD control u = -Kp (p - c) - Kv (v - v_ref) of a double integrator (eq.
 4-5) from a random start 1-5 m from its target, flown in closed loop on the SNN's output u_hat
@@ -26,7 +26,7 @@ import numpy as np
 
 from common.dynamics import integrate
 from common.scenario import SNN, load_builtin
-from edge_agent.snn import SpikeCodingNetwork
+from common.snn import SpikeCodingNetwork
 
 DT = 0.01
 

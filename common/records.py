@@ -170,7 +170,7 @@ def build_report(
             "id": i + 1,
             "neurons": int(neurons[i]),
             "spikes": int(spikes[i]),
-            # the paper's quantity: the SNN fires a neuron at most once per step (edge_agent/snn.py),
+            # the paper's quantity: the SNN fires a neuron at most once per step (common/snn.py),
             # so the spike count is the number of distinct neuron-step firings
             "utilization": float(spikes[i] / (neurons[i] * steps)),
             "weight_updates": int(weight_updates[i]),
@@ -186,7 +186,7 @@ def build_report(
             "state_msgs": int(state_msgs[i]),
             "state_bytes": int(state_bytes[i]),
             "snn_ops": int(snn_ops[i]),
-            # the fraction of dendrite-steps with |M^T r + theta| > 3 (tanh saturated; edge_agent/snn.py)
+            # the fraction of dendrite-steps with |M^T r + theta| > 3 (tanh saturated; common/snn.py)
             "saturated_dendrite_fraction": saturated_dendrites[i] if saturated_dendrites else None,
         })
     sep = min_separation_series(record.edge_p)

@@ -170,7 +170,7 @@ class SNN:
     ``mode``: ``"predict"`` -- the slow connections take the network's own decoded rates and what
     the edge senses (its velocity) as input currents and eq. 3 learns how u evolves between
     references; ``"hold"`` -- the slow connections take only the dendrites of the raw rates (the
-    earlier network: between references it holds its output). See edge_agent/snn.py.
+    earlier network: between references it holds its output). See common/snn.py.
     """
 
     neurons: int
@@ -180,12 +180,12 @@ class SNN:
     nu: float
     k: float
     eta: float
-    decoder_scale: float | None = None  # std of D's entries (the paper's N(0,1) scaled, see edge_agent/snn.py)
+    decoder_scale: float | None = None  # std of D's entries (the paper's N(0,1) scaled, see common/snn.py)
     error_threshold: float | None = None  # |e| above which eq. 3 updates the slow weights
     dendrite_scale: float = 1.0  # std of M's entries (hold) / of the dendrites' read-out of the rates (predict)
     theta_scale: float = 1.0  # std of the dendritic offsets theta
     mode: str = "hold"
-    learn_gain: float = LEARN_GAIN  # predict mode: the normalised rate of eq. 3 (edge_agent/snn.py)
+    learn_gain: float = LEARN_GAIN  # predict mode: the normalised rate of eq. 3 (common/snn.py)
     learn_decay: float = LEARN_DECAY  # predict mode: the slow weights' decay per eq.-3 update
 
 

@@ -57,7 +57,7 @@ def _sent(k: int) -> bool:
 
 def snn_single(n: int, steps: int = 2000, literal: bool = False) -> dict[str, float]:
     """Median us of quiet and active steps of one network at N = n (flock6's Table 5 parameters)."""
-    from edge_agent.snn import LiteralSpikeCodingNetwork, SpikeCodingNetwork
+    from common.snn import LiteralSpikeCodingNetwork, SpikeCodingNetwork
 
     params = dataclasses.replace(load_builtin("flock6").snn, neurons=n)
     cls = LiteralSpikeCodingNetwork if literal else SpikeCodingNetwork
@@ -81,7 +81,7 @@ def snn_single(n: int, steps: int = 2000, literal: bool = False) -> dict[str, fl
 
 def snn_batch(n: int, m: int, steps: int = 1000) -> dict[str, float]:
     """Per-network us of quiet and active steps of a batch of m networks at N = n."""
-    from edge_agent.snn_batch import SpikeCodingNetworkBatch
+    from common.snn_batch import SpikeCodingNetworkBatch
 
     params = dataclasses.replace(load_builtin("flock6").snn, neurons=n)
     batch = SpikeCodingNetworkBatch(params, DT, [[1, i] for i in range(m)])

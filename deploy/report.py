@@ -234,22 +234,24 @@ def snn_step_timing(scenario: Scenario, record: FlightRecord, uav: int, repeats:
     stream (``u`` at the steps a reference was sent, nothing otherwise), split by step class:
     quiet (no reference, no spike), reference without spike, spiking. Also a dense ANN step with the
     same matrix sizes for comparison. Numbers are machine-dependent: reported, never asserted."""
-    from edge_agent.agent import edge_snn, sensed
+    from common.snn import edge_network, reference_gap
 
     i = uav - 1
     u, sent = record.u[:, i], record.ref_sent[:, i]
     best: np.ndarray | None = None
     spikes = np.zeros(record.steps, dtype=np.int64)
     for _ in range(max(1, repeats)):
-        snn = edge_snn(scenario, uav)
-        x = sensed(scenario, record.edge_v[:, i])  # the input currents the edge had at each step
+        snn = edge_network(scenario, uav)
+        x = record.edge_v[:, i] * (1.0 / scenario.control.v_max)  # the input currents the edge had
+        silent = np.arange(record.steps) - np.maximum.accumulate(np.where(sent, np.arange(record.steps), -1))
+        drive = silent <= reference_gap(scenario.schedule)
         ns = np.empty(record.steps, dtype=np.int64)
         clock = time.perf_counter_ns
         for k in range(record.steps):
             ref = u[k] if sent[k] else None
-            xk = x[k]
+            xk, dk = x[k], bool(drive[k])
             t0 = clock()
-            snn.step(ref, xk)
+            snn.step(ref, xk, dk)
             ns[k] = clock() - t0
             spikes[k] = snn.spikes_last_step
         best = ns if best is None else np.minimum(best, ns)

@@ -21,10 +21,10 @@ import numpy as np
 
 from common.envelope import Envelope, fly_one
 from common.scenario import Scenario
-from edge_agent.snn import SpikeCodingNetwork
+from common.snn import edge_network, reference_gap, snn_seed
 
 MODES = ("track", "hold", "failsafe")
-SENSED = 3  # the SNN's input currents (predict mode): the UAV's velocity / v_max
+__all__ = ["MODES", "EdgeCore", "EdgeStep", "snn_seed"]
 
 
 class EdgeStep(NamedTuple):
@@ -37,23 +37,6 @@ class EdgeStep(NamedTuple):
     mode: str
 
 
-def snn_seed(scenario: Scenario, uav_id: int) -> list[int]:
-    """The SNN's seed: a function of the scenario seed and the UAV id only (same in sim and fleet)."""
-    return [scenario.seed, 3, uav_id]
-
-
-def edge_snn(scenario: Scenario, uav_id: int) -> SpikeCodingNetwork:
-    """UAV ``uav_id``'s network: its seed, the envelope's u_max as the dendrites' scale and, in
-    predict mode, `SENSED` input currents (`sensed`)."""
-    return SpikeCodingNetwork(scenario.snn, scenario.dt, n_out=3, seed=snn_seed(scenario, uav_id), n_in=SENSED,
-                              u_scale=scenario.control.u_max)
-
-
-def sensed(scenario: Scenario, v: np.ndarray) -> np.ndarray:
-    """The SNN's input currents from what the UAV senses: its velocity / v_max."""
-    return v * (1.0 / scenario.control.v_max)
-
-
 class EdgeCore:
     """One UAV: SNN + double integrator + link-loss modes."""
 
@@ -61,12 +44,11 @@ class EdgeCore:
         self.scenario = scenario
         self.uav_id = uav_id
         self.dt = scenario.dt
-        self.snn = edge_snn(scenario, uav_id)
+        self.snn = edge_network(scenario, uav_id)
         self._inv_vmax = 1.0 / scenario.control.v_max
         self.p = np.array(p0, dtype=float)
         self.v = np.zeros(3) if v0 is None else np.array(v0, dtype=float)
-        sched = scenario.schedule
-        self.track_gap = sched.max_silence if sched.kind == "event" else sched.period
+        self.track_gap = reference_gap(scenario.schedule)
         self.failsafe_after = max(1, int(round(scenario.failsafe.silence_s / scenario.dt)))
         self.silent_steps = 0
         self.mode = "track"
@@ -76,7 +58,9 @@ class EdgeCore:
         """One step: feed the reference (or nothing) to the SNN, fly the plant on its output."""
         silent = self.silent_steps = 0 if u_ref is not None else self.silent_steps + 1
         snn = self.snn
-        u_hat = snn.step(u_ref, self.v * self._inv_vmax)  # = sensed(scenario, v), without the call
+        # predict mode: the network predicts within the reference gap it learned on, then holds
+        # (`common.snn.edge_inputs`, written out: this is the hot path)
+        u_hat = snn.step(u_ref, self.v * self._inv_vmax, silent <= self.track_gap)
         if silent > self.failsafe_after:
             mode = "failsafe"
             u_applied = -self.scenario.failsafe.kv_hold * self.v

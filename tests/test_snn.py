@@ -1,4 +1,4 @@
-"""The edge SNN core (edge_agent/snn.py, eq. 1-3): exactness, tracking, stability, cost, checkpoints."""
+"""The edge SNN core (common/snn.py, eq. 1-3): exactness, tracking, stability, cost, checkpoints."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.scenario import SNN
-from edge_agent.snn import LiteralSpikeCodingNetwork, SpikeCodingNetwork
+from common.snn import LiteralSpikeCodingNetwork, SpikeCodingNetwork
 
 DT = 0.01
 # Tables 3 and 5 with the decoder scales of deploy15.toml / flock6.toml (spelled out so these tests
@@ -196,10 +196,11 @@ def test_fast_matches_literal_predict(params: SNN) -> None:
     slow = LiteralSpikeCodingNetwork(params, DT, seed=3, n_in=3, u_scale=5.0)
     between = 0
     for k in range(600):
-        u = signal(k) if (k < 50 or k % 10 == 0) else None
+        held = 300 <= k < 360  # a link loss: no references, the output held
+        u = signal(k) if (k < 50 or k % 10 == 0) and not held else None
         x = sensed_signal(k)
         before = fast.spikes_total
-        np.testing.assert_allclose(fast.step(u, x), slow.step(u, x), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(fast.step(u, x, not held), slow.step(u, x, not held), rtol=0, atol=1e-9)
         between += u is None and fast.spikes_total > before
     assert fast.spikes_total == slow.spikes_total
     assert fast.weight_updates == slow.weight_updates > 0

@@ -1,4 +1,4 @@
-"""`SpikeCodingNetworkBatch` (edge_agent/snn_batch.py) against M separate `SpikeCodingNetwork`s: bit-for-bit."""
+"""`SpikeCodingNetworkBatch` (common/snn_batch.py) against M separate `SpikeCodingNetwork`s: bit-for-bit."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from common.scenario import SNN
-from edge_agent.snn import SpikeCodingNetwork
-from edge_agent.snn_batch import SpikeCodingNetworkBatch
+from common.snn import SpikeCodingNetwork
+from common.snn_batch import SpikeCodingNetworkBatch
 
 DT = 0.01
 TABLE3 = SNN(neurons=100, dendrites=30, mu=1e-4, lam=1e-4, nu=1e-4, k=500.0, eta=0.01, decoder_scale=0.002,
@@ -62,8 +62,9 @@ def test_batch_equals_separate_networks_bit_for_bit(params: SNN, cap: int | None
         got = np.array([(k < 50 or k % 5 == 0) if m < 4 else rng.random() < 0.3 for m in range(m_count)])
         u = np.array([signal(k, m) if got[m] else np.full(3, np.nan) for m in range(m_count)])
         x = np.array([sensed(k, m) for m in range(m_count)])
-        expect = np.array([net.step(u[m] if got[m] else None, x[m]) for m, net in enumerate(nets)])
-        out = batch.step(u, got, x)
+        drive = np.array([k % 100 < 70 or m % 2 == 0 for m in range(m_count)])  # some rows hold for a while
+        expect = np.array([net.step(u[m] if got[m] else None, x[m], bool(drive[m])) for m, net in enumerate(nets)])
+        out = batch.step(u, got, x, drive)
         assert np.array_equal(out, expect), k
         assert np.array_equal(batch.spikes_last_step, [net.spikes_last_step for net in nets])
         for m, net in enumerate(nets):

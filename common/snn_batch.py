@@ -5,7 +5,7 @@ hence their own D, M, theta, weights and state, and steps all of them with one s
 calls: per step a few dozen calls in all instead of a few dozen per network, so the per-network
 cost falls roughly as 1/M until the arithmetic dominates (`neurotwin bench`).
 
-Exactness. Row m of the batch follows network m of `edge_agent.snn.SpikeCodingNetwork` operation
+Exactness. Row m of the batch follows network m of `common.snn.SpikeCodingNetwork` operation
 for operation: the same lazy state (r = s rb, M^T r = s xb, D r = s uhb, V = c V0 + D^T Q), the
 same branch decisions per row (reference or not, learned or not, the exact materialisation bound,
 greedy spiking one neuron at a time, the spike cap, the renormalisation), the same elementwise
@@ -38,7 +38,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from common.scenario import SNN
-from edge_agent.snn import _RENORM_BELOW, LEARN_CLIP, SATURATED, SpikeCodingNetwork, _costs, _draw, _threshold
+from common.snn import _RENORM_BELOW, LEARN_CLIP, SATURATED, SpikeCodingNetwork, _costs, _draw, _threshold
 
 
 class SpikeCodingNetworkBatch:
@@ -100,6 +100,7 @@ class SpikeCodingNetworkBatch:
         self.dendrite_steps = np.zeros(mm, dtype=np.int64)
         self.saturated_steps = np.zeros(mm, dtype=np.int64)
         self.sat_last = np.zeros(mm, dtype=np.int64)
+        self.undriven = np.zeros(mm, dtype=np.int64)
         self.steps = 0
         self.spikes_total = np.zeros(mm, dtype=np.int64)
         self.spikes_last_step = np.zeros(mm, dtype=np.int64)
@@ -164,7 +165,7 @@ class SpikeCodingNetworkBatch:
             "ops_total": int(self.ops_total[m]), "ops_last_step": int(self.ops_last_step[m]),
             "learned": int(self.learned[m]), "fired_last_step": self.fired(m),
             "dendrite_steps": int(self.dendrite_steps[m]), "saturated_steps": int(self.saturated_steps[m]),
-            "sat_last": int(self.sat_last[m]),
+            "sat_last": int(self.sat_last[m]), "undriven": int(self.undriven[m]),
         }
         return d
 
@@ -183,7 +184,7 @@ class SpikeCodingNetworkBatch:
         for key in ("s", "c", "rho"):
             getattr(self, key)[m] = float(d[key])  # type: ignore[arg-type]
         for key in ("spikes_total", "spikes_last_step", "weight_updates", "ops_total", "ops_last_step",
-                    "dendrite_steps", "saturated_steps", "sat_last"):
+                    "dendrite_steps", "saturated_steps", "sat_last", "undriven"):
             getattr(self, key)[m] = int(d.get(key, 0))  # type: ignore[call-overload]
         self.learned[m] = bool(d["learned"])
         self.steps = int(d["steps"])  # type: ignore[call-overload]
@@ -241,11 +242,12 @@ class SpikeCodingNetworkBatch:
         return arg
 
     def step(self, u: np.ndarray | None = None, mask: np.ndarray | None = None,
-             x: np.ndarray | None = None) -> np.ndarray:
+             x: np.ndarray | None = None, drive: np.ndarray | None = None) -> np.ndarray:
         """Advance every network by one dt. ``u`` (M, n_out): the references; ``mask`` (M,) bool:
         which rows got one this step (default: every row if ``u`` is given, none if it is None).
         Rows outside ``mask`` ignore their ``u`` (may be NaN). ``x`` (M, n_in): predict mode's input
-        currents. Returns u_hat (M, n_out)."""
+        currents; ``drive`` (M,) bool: predict mode's drive per row (default: every row, see the single
+        network's ``drive``). Returns u_hat (M, n_out)."""
         o, n, p, mm, f = self.n_out, self.n, self.p, self.m, self.f
         ops = np.zeros(mm, dtype=np.int64)
         if u is not None:
@@ -262,7 +264,8 @@ class SpikeCodingNetworkBatch:
             ref = np.zeros(mm, dtype=bool)
             R = np.zeros(0, dtype=np.intp)
         learned0 = self.learned.copy()
-        L = np.flatnonzero(learned0)
+        drv = np.ones(mm, dtype=bool) if drive is None or not self.predict else np.asarray(drive, dtype=bool)
+        L = np.flatnonzero(learned0 & drv)  # the rows whose learned slow drive acts this step
         Ls = self._sel(L)
         s0 = self.s.copy()
         every = slice(None)
@@ -326,7 +329,8 @@ class SpikeCodingNetworkBatch:
                     self.weight_updates[U] += 1
                     self.learned[U] = True
         if self.predict:
-            quiet = np.flatnonzero(~ref)
+            self.undriven[~ref & ~drv] = 1
+            quiet = np.flatnonzero(~ref & drv)
             if quiet.size:
                 quiet = self._sel(quiet)
                 self.z[quiet] += self.dt * psi[quiet]  # the presynaptic trace since the last reference
@@ -433,6 +437,9 @@ class SpikeCodingNetworkBatch:
         """Predict mode's eq. 3 for the reference ``rows`` (e, ee, upd: theirs), as the single
         network's `_learn_predict`; resets their traces."""
         o, f = self.n_out, self.f
+        held = self.undriven[rows] != 0  # held since their last reference: no learning
+        self.undriven[rows] = 0
+        upd = upd & ~held
         U = rows[upd]
         if U.size:
             zu = self.z[U]

@@ -69,7 +69,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from common.scenario import SNN, derived_error_threshold
+from common.scenario import SNN, Scenario, Schedule, derived_error_threshold
 
 LEARN_CLIP = 4.0  # predict: eq. 3 counts an error beyond this many thresholds as this many (a jump of the law)
 SATURATED = 3.0  # a dendrite with |input| above this is saturated (tanh within 0.5 % of +-1)
@@ -131,7 +131,7 @@ class SpikeCodingNetwork:
     ``(W * psi).sum(axis=1)``, ``|x|^2 = x_0^2 + x_1^2 + x_2^2``, and the fast-weight column of
     a spike, ``Omega_f[:, i] = D^T D_i + mu' e_i``, is applied as ``V -= G[i]; V_i -= mu'`` with
     ``G = D^T D`` formed by the same elementwise sums. The same operations on stacked arrays give
-    the same bits, so `edge_agent.snn_batch.SpikeCodingNetworkBatch` (M of these stepped at once)
+    the same bits, so `common.snn_batch.SpikeCodingNetworkBatch` (M of these stepped at once)
     reproduces M separate instances exactly. With small n_out this costs about as many numpy
     calls as the BLAS form.
 
@@ -191,6 +191,7 @@ class SpikeCodingNetwork:
         self.dendrite_steps = 0  # dendrite-steps seen, and those with |M^T r + theta| > SATURATED
         self.saturated_steps = 0
         self.sat_last = 0  # hold: the count of the last step the dendrites were evaluated at
+        self.undriven = 0  # predict: 1 if the output was held (drive=False) since the last reference
         # the ops of a step's fixed parts: the leak (c, Q, s); the learned drive (psi, W psi, Q);
         # a reference's feedback (e, D^T Q and D^T e, V), its relaxation and the |e| test
         o, p = n_out, self.p
@@ -299,9 +300,12 @@ class SpikeCodingNetwork:
             acc += rows[k] * x[k]
         return acc
 
-    def step(self, u: np.ndarray | None, x: np.ndarray | Sequence[float] | None = None) -> np.ndarray:
+    def step(self, u: np.ndarray | None, x: np.ndarray | Sequence[float] | None = None,
+             drive: bool = True) -> np.ndarray:
         """Advance one dt (eq. 1-3); ``u`` is the reference if one arrived this step, else None;
-        ``x`` (predict mode, ``n_in`` numbers): the input currents of what the edge senses."""
+        ``x`` (predict mode, ``n_in`` numbers): the input currents of what the edge senses;
+        ``drive`` (predict mode): False holds the output (no slow drive, no trace), and the next
+        reference does not learn (its error is not the prediction's)."""
         o, n, p = self.n_out, self.n, self.p
         a = self.a
         # 1. learned slow drive (eq. 2's Omega_s psi), accumulated in the n_out space, and the leak
@@ -322,7 +326,7 @@ class SpikeCodingNetwork:
             ops = self._ops_leak + self._ops_phi
             self.dendrite_steps += p
             self.saturated_steps += self.sat_last
-            if learned:
+            if learned and drive:
                 w = np.add.reduce(np.multiply(self.W, phi, out=self._wpsi), 1).tolist()  # = (W * phi).sum(axis=1)
                 dt = self.dt
                 q = self._q = [y * a + dt * v for y, v in zip(self._q, w, strict=True)]  # Q <- a Q + dt W phi
@@ -375,8 +379,11 @@ class SpikeCodingNetwork:
                 self.learned = True
         else:
             if self.predict:
-                self.z += self.dt * psi  # the trace of the presynaptic activity since the last reference
-                ops += 2 * self.f
+                if drive:
+                    self.z += self.dt * psi  # the trace of the presynaptic activity since the last reference
+                    ops += 2 * self.f
+                else:
+                    self.undriven = 1
             if self.rho <= 0.0 or learned:
                 # rho <= 0: the spike cap left neurons above threshold; else an exact bound on V - T
                 if self.rho > 0.0:
@@ -460,7 +467,9 @@ class SpikeCodingNetwork:
         `LEARN_CLIP` thresholds; only when |e| > error_threshold. Resets the trace. Returns the ops."""
         z = self.z
         ops = 0
-        if ee > self.err_thr2:
+        if self.undriven:  # the output held since the last reference: nothing predicted, nothing to learn
+            self.undriven = 0
+        elif ee > self.err_thr2:
             zz = float(np.add.reduce(np.multiply(z, z)[None, :], 1)[0])  # |z|^2 (the batch's row sums)
             ops += 2 * self.f + 1
             if zz > 0.0:
@@ -508,9 +517,9 @@ class SpikeCodingNetwork:
     _ARRAYS = ("D", "M", "theta", "A", "rb", "xb", "uhb", "V0", "Q", "W", "z")
     _SCALARS = ("s", "c", "rho")
     _COUNTERS = ("steps", "spikes_total", "spikes_last_step", "weight_updates", "ops_total", "ops_last_step",
-                 "dendrite_steps", "saturated_steps", "sat_last")
+                 "dendrite_steps", "saturated_steps", "sat_last", "undriven")
     # absent from older checkpoints
-    _SINCE = {"A": None, "z": None, "dendrite_steps": 0, "saturated_steps": 0, "sat_last": 0}
+    _SINCE = {"A": None, "z": None, "dendrite_steps": 0, "saturated_steps": 0, "sat_last": 0, "undriven": 0}
 
     def state_dict(self) -> dict[str, np.ndarray | int | float]:
         """Everything needed to resume bit-identically (weights, lazy r / V state, counters)."""
@@ -564,8 +573,10 @@ class LiteralSpikeCodingNetwork:
         self.spikes_total = 0
         self.weight_updates = 0
         self.saturated_steps = 0
+        self.undriven = False
 
-    def step(self, u: np.ndarray | None, x: np.ndarray | Sequence[float] | None = None) -> np.ndarray:
+    def step(self, u: np.ndarray | None, x: np.ndarray | Sequence[float] | None = None,
+             drive: bool = True) -> np.ndarray:
         p = self.params
         a = math.exp(-p.lam * self.dt)
         arg = self.M.T @ self.r + self.theta
@@ -576,14 +587,17 @@ class LiteralSpikeCodingNetwork:
                                   [1.0]])
         else:
             phi = psi
-        self.V = a * self.V + self.dt * (self.Omega_s @ phi)  # eq. 2: leak + slow drive
+        drive = drive or not self.predict
+        self.V = a * self.V + (self.dt * (self.Omega_s @ phi) if drive else 0.0)  # eq. 2: leak + slow drive
         self.r = a * self.r  # r' = -lam r between spikes
         self.u_hat = self.D @ self.r
         if u is not None:
             e = np.asarray(u, dtype=float) - self.u_hat
             g = 1.0 - math.exp(-p.k * self.dt)
             self.V = self.V + g * (self.D.T @ e - self.mu_c * self.r - self.V)  # eq. 2: k D^T e
-            if np.linalg.norm(e) > self.threshold:  # eq. 3
+            if self.undriven:
+                self.undriven = False
+            elif np.linalg.norm(e) > self.threshold:  # eq. 3
                 if not self.predict:
                     self.Omega_s += p.eta * self.dt * np.outer(self.D.T @ e, psi)
                     self.weight_updates += 1
@@ -594,8 +608,10 @@ class LiteralSpikeCodingNetwork:
                         p.learn_gain / (self.z @ self.z) * np.outer(self.D.T @ e, self.z))
                     self.weight_updates += 1
             self.z = np.zeros_like(self.z)
-        elif self.predict:
+        elif self.predict and drive:
             self.z = self.z + self.dt * phi
+        elif self.predict:
+            self.undriven = True
         fired = np.zeros(len(self.T), dtype=bool)  # one spike per neuron per step
         for _ in range(self.max_spikes):
             i = int(np.argmax(np.where(fired, -np.inf, self.V - self.T)))
@@ -607,3 +623,35 @@ class LiteralSpikeCodingNetwork:
             self.u_hat = self.D @ self.r
             self.spikes_total += 1
         return self.u_hat.copy()
+
+
+# --------------------------------------------------------------------------- one UAV's network
+
+SENSED = 3  # predict mode's input currents from what the UAV senses: its velocity / v_max
+
+
+def snn_seed(scenario: Scenario, uav_id: int) -> list[int]:
+    """A UAV's SNN seed: a function of the scenario seed and the UAV id only (same in sim, fleet and
+    the cloud's mirror of the edge)."""
+    return [scenario.seed, 3, uav_id]
+
+
+def edge_network(scenario: Scenario, uav_id: int) -> SpikeCodingNetwork:
+    """UAV ``uav_id``'s network: its seed, the envelope's u_max as the dendrites' scale and `SENSED`
+    input currents (`edge_inputs`)."""
+    return SpikeCodingNetwork(scenario.snn, scenario.dt, n_out=3, seed=snn_seed(scenario, uav_id), n_in=SENSED,
+                              u_scale=scenario.control.u_max)
+
+
+def reference_gap(schedule: Schedule) -> int:
+    """The most steps a schedule leaves between two references of a UAV that hears them all: its
+    period, or the heartbeat of the event-driven kinds."""
+    return schedule.max_silence if schedule.kind in ("event", "predict") else schedule.period
+
+
+def edge_inputs(scenario: Scenario, v: np.ndarray, silent_steps: int) -> tuple[np.ndarray, bool]:
+    """What an edge's network gets besides its reference at a step: the input currents (velocity /
+    v_max) and whether it drives its prediction -- only within the reference gap it learned on
+    (`reference_gap`); a UAV that has heard nothing for longer holds its output (measured: the
+    learned dynamics flown open loop for seconds drift, README)."""
+    return v * (1.0 / scenario.control.v_max), silent_steps <= reference_gap(scenario.schedule)
