@@ -13,6 +13,10 @@ one not yet released is held on its pad (u = 0) and avoided by the others.
 Silent UAVs (`cloud_service.twin.EdgeModel`): when a UAV's telemetry stops, its twin flies what
 the edge flies by the edge's own rules (hold, then the failsafe brake) instead of the cloud's
 references; the reference is still computed and sent (it may get through).
+
+Send-on-prediction-error (schedule ``predict``): the core mirrors every edge's network
+(`cloud_service.mirror`) and its twins fly what those networks output, by the edge's rules, for
+every UAV -- the twin is then the edge, bit for bit, while every reference arrives.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import numpy as np
 
 from cloud_service.control import control_law
 from cloud_service.formation import FormationPlan
+from cloud_service.mirror import EdgeMirror
 from cloud_service.schedule import ReferenceSchedule
 from cloud_service.takeoff import TakeoffPlan
 from cloud_service.twin import EdgeModel, VirtualTwin
@@ -55,6 +60,8 @@ class CloudCore:
         self.edges = EdgeModel(scenario.n_uavs, max(1, int(round(scenario.failsafe.silence_s / scenario.dt))),
                                scenario.failsafe.kv_hold)
         self.schedule = ReferenceSchedule(scenario.schedule, scenario.n_uavs)
+        # send-on-prediction-error: the twin flies what the mirrored edge networks fly
+        self.mirror = EdgeMirror(scenario) if scenario.schedule.kind == "predict" else None
         self.next_ref_seq = np.zeros(scenario.n_uavs, dtype=np.int64)
         self._ref_steps: list[dict[int, int]] = [{} for _ in range(scenario.n_uavs)]
         self._set_members(np.ones(scenario.n_uavs, dtype=bool))
@@ -91,10 +98,16 @@ class CloudCore:
             u[~self.active] = 0.0
         if not self.takeoff.done:
             u[~self.takeoff.update(self.twin.p)] = 0.0  # held on its pad until its wave goes
-        send = self.schedule.select(step, u, self.active)
-        flown = self.edges.apply(step, u, self.twin.v)
-        if not self._all_active and flown is not u:
-            flown[~self.active] = 0.0
+        mirror = self.mirror
+        send = self.schedule.select(step, u, self.active, None if mirror is None else mirror.u_hat)
+        if mirror is None:
+            flown = self.edges.apply(step, u, self.twin.v)
+            if not self._all_active and flown is not u:
+                flown[~self.active] = 0.0
+        else:  # the edges it hears get their reference; each flies its network's output by its rules
+            flown = mirror.step(u, send & ~self.edges.silent, self.twin.v)
+            if not self._all_active:
+                flown = np.where(self.active[:, None], flown, 0.0)
         self.twin.step(flown, sc.dt)
         return CloudStep(step=step, u=u, targets=targets, send=send)
 

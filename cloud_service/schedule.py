@@ -6,6 +6,10 @@
 - ``event``: send-on-delta: a UAV gets a reference when its ``u`` differs from the last one sent to
   it by more than ``threshold`` (Euclidean norm), or after ``max_silence`` steps as a heartbeat;
   the first step always sends.
+- ``predict``: send-on-prediction-error: as ``event``, but against what the edge flies now -- its
+  network's output, which the cloud knows from its mirror of that network (`cloud_service.mirror`)
+  -- instead of the last ``u`` sent: a reference goes out only when the edge's own prediction has
+  drifted from the law by more than ``threshold``.
 
 `ReferenceSchedule.select` is the only stateful part (the event schedule remembers what it sent);
 the cloud calls it once per step, in step order.
@@ -28,15 +32,17 @@ class ReferenceSchedule:
         self._last_u = np.full((n_uavs, 3), np.nan)
         self._last_step = np.full(n_uavs, -(10**9), dtype=np.int64)
 
-    def select(self, step: int, u: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+    def select(self, step: int, u: np.ndarray, allowed: np.ndarray | None = None,
+               predicted: np.ndarray | None = None) -> np.ndarray:
         """Boolean mask (n,) of the UAVs that get ``u[i]`` sent at ``step`` (only ``allowed`` ones);
-        records the sends."""
+        records the sends. ``predicted`` (n, 3): for ``predict``, what each edge flies now."""
         if self.schedule.kind in ("paper", "periodic"):
             if not is_fixed_send_step(self.schedule, step):
                 return np.zeros(self.n, dtype=bool)  # nothing sent, nothing to record
             mask = np.ones(self.n, dtype=bool)
         else:
-            delta = np.linalg.norm(u - self._last_u, axis=1)
+            ref = predicted if self.schedule.kind == "predict" and step > 0 else self._last_u
+            delta = np.linalg.norm(u - ref, axis=1)
             stale = (step - self._last_step) >= self.schedule.max_silence
             mask = ~(delta <= self.schedule.threshold) | stale  # NaN (never sent) -> send
         if allowed is not None:

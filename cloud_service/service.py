@@ -293,7 +293,7 @@ class CloudService(ServiceShell):
         heard_at = dict.fromkeys(sc.uav_ids, 0)  # the step at which each UAV's newest telemetry came
         # an edge reports every batch (at most the schedule's gap of steps): two gaps and a margin
         # without telemetry and its twin follows the edge's link-loss rules
-        gap = sc.schedule.max_silence if sc.schedule.kind == "event" else sc.schedule.period
+        gap = sc.schedule.max_silence if sc.schedule.kind in ("event", "predict") else sc.schedule.period
         silent_after = 2 * gap + max(2, int(round(0.05 / sc.dt)))
         steps = min(start.steps, sc.steps)
         for k in range(steps):

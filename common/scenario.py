@@ -213,7 +213,8 @@ def derived_error_threshold(decoder_scale: float, n_out: int = 3) -> float:
 class Schedule:
     """When the cloud sends a reference: ``paper`` = every step for ``continuous_steps``, then every
     ``period`` steps; ``periodic`` = every ``period`` steps; ``event`` = send-on-delta with
-    ``threshold`` and a heartbeat every ``max_silence`` steps."""
+    ``threshold`` and a heartbeat every ``max_silence`` steps; ``predict`` = send-on-prediction-
+    error: as ``event``, against what the edge's network outputs (the cloud mirrors it)."""
 
     kind: str = "paper"
     continuous_steps: int = 50
@@ -619,7 +620,7 @@ def _build(r: _Reader) -> Scenario:
 
     rsch = r.sub("schedule")
     schedule = Schedule(
-        kind=rsch.string("kind", "paper", choices=("paper", "periodic", "event")),
+        kind=rsch.string("kind", "paper", choices=("paper", "periodic", "event", "predict")),
         continuous_steps=rsch.integer("continuous_steps", 50, ge=0),
         period=rsch.integer("period", 5, ge=1),
         threshold=rsch.number("threshold", 0.05, ge=0),
