@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from common import geometry
+
 SCHEMA_VERSION = 1
 
 
@@ -575,6 +577,13 @@ def _build(r: _Reader) -> Scenario:
     rc.done()
     if control.r_d <= control.r_s:
         raise ScenarioError(f"control.r_d: must be > control.r_s (got r_d={control.r_d}, r_s={control.r_s})")
+    stop = control.v_max ** 2 / (2.0 * control.u_max)
+    margin = surface_range(control) - control.r_s
+    if stop >= margin:
+        raise ScenarioError(
+            f"control: a UAV at v_max = {control.v_max:g} m/s needs v_max^2 / (2 u_max) = {stop:.3g} m to stop, "
+            f"not less than the {margin:.3g} m between where the safety terms start (r_s + (r_d - r_s) / 2) "
+            "and r_s: lower v_max, raise u_max or widen r_d - r_s")
 
     rn = r.sub("snn", required=True)
     neurons = rn.integer("neurons", ge=3, le=100_000)
@@ -723,8 +732,6 @@ def _inside_room(room: Room, x: np.ndarray) -> bool:
 def _check_layout(sc: Scenario) -> None:
     """Where things are: region and pads inside the room, obstacles in the room, no pad or
     region inside an obstacle (one clear message each)."""
-    from common import geometry  # geometry imports this module's dataclasses
-
     room = sc.room
     lo, hi = region_sweep(sc.region, sc.flock, sc.duration_s)
     if not (_inside_room(room, lo) and _inside_room(room, hi)):
