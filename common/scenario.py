@@ -376,6 +376,12 @@ def to_dict(scenario: Scenario) -> dict[str, Any]:
         out["start"].pop("positions")
     if math.isinf(scenario.flock.start_s):
         out["flock"]["start_s"] = "never"
+    # derived SNN scales stay derived: left out, they follow the (maybe overridden) envelope on load
+    snn = scenario.snn
+    if snn.error_threshold == derived_error_threshold(snn.decoder_scale):
+        del out["snn"]["error_threshold"]
+    if snn.decoder_scale == derived_decoder_scale(scenario.control.u_max, scenario.dt, snn.neurons):
+        del out["snn"]["decoder_scale"]
     return _lists(out)
 
 

@@ -82,15 +82,18 @@ def _draw(params: SNN, n_out: int, seed: int | Sequence[int], u_scale: float = 1
 
     hold: M ~ dendrite_scale N(0, 1), applied to the raw rates r; A is empty (0 x P). predict: the
     dendrites read the rates through the decoder, M = D^T A with A (n_out x P) ~ dendrite_scale
-    N(0, 1) / u_scale, so M^T r = A^T u_hat stays O(1) however many spikes r has counted (the
-    step uses A; M is formed for the literal reference and the dense-ANN comparison)."""
+    N(0, 1) / u_scale, so M^T r = A^T u_hat stays O(1) however many spikes r has counted. M is
+    formed elementwise (sum_k D[k]^T A[k] in order k, no BLAS) so every host gets the same bits
+    (the cloud's mirror of an edge's network must equal it)."""
     if params.decoder_scale is None:
         raise ValueError("snn.decoder_scale: not set (common.scenario derives it from the envelope)")
     rng = np.random.default_rng(seed)
     d = params.decoder_scale * rng.standard_normal((n_out, params.neurons))
     if params.mode == "predict":
         a = params.dendrite_scale * rng.standard_normal((n_out, params.dendrites)) / u_scale
-        m = d.T @ a
+        m = d[0][:, None] * a[0]
+        for k in range(1, n_out):
+            m += d[k][:, None] * a[k]
     else:
         m = params.dendrite_scale * rng.standard_normal((params.neurons, params.dendrites))
         a = np.zeros((0, params.dendrites))
@@ -190,7 +193,7 @@ class SpikeCodingNetwork:
         self.ops_last_step = 0
         self.dendrite_steps = 0  # dendrite-steps seen, and those with |M^T r + theta| > SATURATED
         self.saturated_steps = 0
-        self.sat_last = 0  # hold: the count of the last step the dendrites were evaluated at
+        self.sat_last = 0  # saturated dendrites at the r of the last spike (`_count_saturated`)
         self.undriven = 0  # predict: 1 if the output was held (drive=False) since the last reference
         # the ops of a step's fixed parts: the leak (c, Q, s); the learned drive (psi, W psi, Q);
         # a reference's feedback (e, D^T Q and D^T e, V), its relaxation and the |e| test
@@ -198,9 +201,10 @@ class SpikeCodingNetwork:
         self._ops_leak = 2 + o
         self._ops_drive = 3 * p + o * p + 2 * o
         self._ops_ref = (2 * o + 2 * n * o + n) + 2 * n + (2 * o + 1)
-        # predict: the dendrites and phi (u_hat at the step's start, A^T u_hat, tanh, u_hat / u_scale)
-        self._ops_phi = o + 2 * o * p + p + o
+        # predict: the dendrites and phi (s0 xb + theta, tanh, u_hat / u_scale)
+        self._ops_phi = 3 * p + 2 * o
         self._ops_wphi = 2 * o * f + 2 * o
+        self._count_saturated()  # at r = 0: |theta| > SATURATED
 
     def _derive(self) -> None:
         """Quantities fixed by D: thresholds T, |D_i|, the rows of D, and the step's scratch arrays."""
@@ -227,20 +231,23 @@ class SpikeCodingNetwork:
         f = self.p + (o + self.n_in + 1 if self.predict else 0)
         self._phi = np.empty(f)
         self._wpsi = np.empty((o, f))
-        self._a_rows = list(self.A)  # predict: the rows of A
+        self._arg = np.empty(self.p)
+        self._absarg = np.empty(self.p)
+        self._sat = np.empty(self.p, dtype=bool)
+        self._zstep = np.empty(f)
 
     def _dendrites(self, s0: float) -> np.ndarray:
-        """The dendrites' input at the r of the step's start (a fresh array): hold s0 xb + theta;
-        predict theta + sum_k A[k] u_hat_k, u_hat = s0 uhb; also counts the saturated ones."""
-        if self.predict:
-            arg = self.theta.copy()
-            for row, x in zip(self._a_rows, self._uh, strict=True):
-                arg += row * (s0 * x)
-        else:
-            arg = self.xb * s0
-            arg += self.theta
-        self.sat_last = int(np.count_nonzero(np.abs(arg) > SATURATED))
+        """The dendrites' input M^T r + theta at the r of the step's start, s0 xb + theta (scratch,
+        valid until the next call; in predict mode M^T r = A^T u_hat)."""
+        arg = np.multiply(self.xb, s0, out=self._arg)
+        arg += self.theta
         return arg
+
+    def _count_saturated(self) -> None:
+        """``sat_last``: how many dendrites have |M^T r + theta| > `SATURATED` at the current r."""
+        arg = self._dendrites(self.s)
+        np.abs(arg, out=self._absarg)
+        self.sat_last = int(np.count_nonzero(np.greater(self._absarg, SATURATED, out=self._sat)))
 
     # ------------------------------------------------------------------ outputs
 
@@ -324,8 +331,6 @@ class SpikeCodingNetwork:
             phi[-1] = 1.0
             psi = phi
             ops = self._ops_leak + self._ops_phi
-            self.dendrite_steps += p
-            self.saturated_steps += self.sat_last
             if learned and drive:
                 w = np.add.reduce(np.multiply(self.W, phi, out=self._wpsi), 1).tolist()  # = (W * phi).sum(axis=1)
                 dt = self.dt
@@ -379,8 +384,8 @@ class SpikeCodingNetwork:
                 self.learned = True
         else:
             if self.predict:
-                if drive:
-                    self.z += self.dt * psi  # the trace of the presynaptic activity since the last reference
+                if drive:  # the trace of the presynaptic activity since the last reference
+                    self.z += np.multiply(psi, self.dt, out=self._zstep)
                     ops += 2 * self.f
                 else:
                     self.undriven = 1
@@ -407,19 +412,17 @@ class SpikeCodingNetwork:
             if self.max_spikes > 0 and diff[i] > 0.0:
                 fired_l: list[int] = []
                 M, G, cols, mu_c, rb, xb = self.M, self.G, self._cols, self.mu_c, self.rb, self.xb
-                hold = not self.predict  # predict: the dendrites read u_hat, M^T r is not kept
                 Tb = self._T_block  # T with +inf at the neurons that fired this step (refractory)
                 cap = self.max_spikes
                 inv = 1.0 / s  # a spike adds 1 to r = s rb
                 while True:
                     rb[i] += inv
-                    if hold:
-                        xb += inv * M[i]
+                    xb += inv * M[i]
                     uh = [y + inv * v for y, v in zip(uh, cols[i], strict=True)]  # uhb += inv D[:, i]
                     V -= G[i]  # Omega_f[:, i] = D^T D_i + mu' e_i
                     V[i] -= mu_c
                     Tb[i] = math.inf
-                    ops += 2 + (p if hold else 0) + o + n
+                    ops += 2 + p + o + n
                     fired_l.append(i)
                     if len(fired_l) >= cap:
                         break
@@ -438,13 +441,12 @@ class SpikeCodingNetwork:
             diff /= self.d_norm
             self.rho = min(float(np.minimum.reduce(diff)), self._rho_T)
             ops += 4 * n
-        if not self.predict:
-            # hold: the dendrites' saturation, evaluated where r changed (a live step); a quiet
-            # step's r only decays by a(< 1e-4 relative), so it repeats the last count
-            if v_live and psi is None:
-                self._dendrites(s0)
-            self.dendrite_steps += p
-            self.saturated_steps += self.sat_last
+        # the dendrites' saturation: recounted where a spike changed r, held in between (the
+        # rates' decay between spikes, a = exp(-lam dt) per step, hardly moves them)
+        if fired.size:
+            self._count_saturated()
+        self.dendrite_steps += p
+        self.saturated_steps += self.sat_last
         if s < _RENORM_BELOW:
             self.rb *= s
             self.xb *= s

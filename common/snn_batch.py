@@ -101,6 +101,7 @@ class SpikeCodingNetworkBatch:
         self.saturated_steps = np.zeros(mm, dtype=np.int64)
         self.sat_last = np.zeros(mm, dtype=np.int64)
         self.undriven = np.zeros(mm, dtype=np.int64)
+        self._count_saturated(slice(None))  # at r = 0
         self.steps = 0
         self.spikes_total = np.zeros(mm, dtype=np.int64)
         self.spikes_last_step = np.zeros(mm, dtype=np.int64)
@@ -229,17 +230,14 @@ class SpikeCodingNetworkBatch:
         return slice(None) if idx.size == self.m else idx
 
     def _dendrites(self, rows: np.ndarray | slice, s0: np.ndarray) -> np.ndarray:
-        """The dendrites' input of the given rows at the r of the step's start (as the single
-        network's `_dendrites`), and their saturated counts into ``sat_last``."""
-        if self.predict:
-            arg = self.theta[rows].copy()
-            for k in range(self.n_out):
-                arg += self.A[rows, k, :] * (s0[rows] * self.uhb[rows, k])[:, None]
-        else:
-            arg = self.xb[rows] * s0[rows, None]
-            arg += self.theta[rows]
-        self.sat_last[rows] = np.count_nonzero(np.abs(arg) > SATURATED, axis=1)
+        """The dendrites' input s0 xb + theta of the given rows (as the single network's `_dendrites`)."""
+        arg = self.xb[rows] * s0[rows, None]
+        arg += self.theta[rows]
         return arg
+
+    def _count_saturated(self, rows: np.ndarray | slice) -> None:
+        """``sat_last`` of the given rows at their current r (the single network's `_count_saturated`)."""
+        self.sat_last[rows] = np.count_nonzero(np.abs(self._dendrites(rows, self.s)) > SATURATED, axis=1)
 
     def step(self, u: np.ndarray | None = None, mask: np.ndarray | None = None,
              x: np.ndarray | None = None, drive: np.ndarray | None = None) -> np.ndarray:
@@ -277,9 +275,7 @@ class SpikeCodingNetworkBatch:
             if self.n_in:
                 psi[:, p + o:p + o + self.n_in] = x
             psi[:, -1] = 1.0
-            ops += 2 * o + 2 * o * p + p
-            self.dendrite_steps += p
-            self.saturated_steps += self.sat_last
+            ops += 3 * p + 2 * o
         else:
             psi = np.empty((mm, p)) if L.size else None
             if L.size:
@@ -333,7 +329,7 @@ class SpikeCodingNetworkBatch:
             quiet = np.flatnonzero(~ref & drv)
             if quiet.size:
                 quiet = self._sel(quiet)
-                self.z[quiet] += self.dt * psi[quiet]  # the presynaptic trace since the last reference
+                self.z[quiet] += psi[quiet] * self.dt  # the presynaptic trace since the last reference
                 ops[quiet] += 2 * f
         # other rows: materialise when a spike is possible (exact bound) or the cap left one pending
         cand = ~ref & ((self.rho <= 0.0) | learned0)
@@ -360,7 +356,6 @@ class SpikeCodingNetworkBatch:
         neurons_log: list[np.ndarray] = []
         if n_live:
             T = self.T
-            hold = not self.predict  # predict: the dendrites read u_hat, M^T r is not kept
             if self.max_spikes > 0:
                 diff = self.V0[live] - T[live]
                 i = diff.argmax(axis=1)
@@ -373,8 +368,7 @@ class SpikeCodingNetworkBatch:
                 while act.size:
                     inv = 1.0 / self.s[act]
                     self.rb[act, i] += inv
-                    if hold:
-                        self.xb[act] += inv[:, None] * self.Mden[act, i]
+                    self.xb[act] += inv[:, None] * self.Mden[act, i]
                     self.uhb[act] += inv[:, None] * self.D[act, :, i]
                     if self.G is not None:
                         self.V0[act] -= self.G[act, i]  # D^T D_i
@@ -382,7 +376,7 @@ class SpikeCodingNetworkBatch:
                         self.V0[act] -= self._dtx(act, self.D[act, :, i])  # the same sums, formed on the fly
                     self.V0[act, i] -= self.mu_c
                     Tb[act, i] = np.inf
-                    ops[act] += 2 + (p if hold else 0) + o + n
+                    ops[act] += 2 + p + o + n
                     rows_log.append(act)
                     neurons_log.append(i)
                     count += 1  # every row still in the loop has fired `count` spikes this step
@@ -400,15 +394,10 @@ class SpikeCodingNetworkBatch:
             self.Q[live] = 0.0
             self.rho[live] = (np.minimum(T[live], T[live] - self.V0[live]) / self.d_norm[live]).min(axis=1)
             ops[live] += 4 * n
-        if not self.predict:
-            # hold: saturation evaluated where r changed (as the single network)
-            done = learned0.copy()
-            done[need] = True
-            again = np.flatnonzero(live_mask & ~done)
-            if again.size:
-                self._dendrites(again, s0)
-            self.dendrite_steps += p
-            self.saturated_steps += self.sat_last
+        if rows_log:  # the dendrites' saturation, recounted where a spike changed r (as the single network)
+            self._count_saturated(np.unique(np.concatenate(rows_log)))
+        self.dendrite_steps += p
+        self.saturated_steps += self.sat_last
         small = np.flatnonzero(self.s < _RENORM_BELOW)
         if small.size:
             sc = self.s[small, None]

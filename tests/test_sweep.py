@@ -14,6 +14,7 @@ from deploy.cli.main import app
 from deploy.tools.sweep import (
     DEFAULT_GRID,
     SpecError,
+    best_by_tracking,
     best_schedule,
     mark_front,
     pareto_front,
@@ -81,7 +82,8 @@ def test_best_schedule():
 
 def test_tiny_sweep_and_cli(tmp_path):
     sc = load_builtin("flock6").with_steps(80)
-    rows = run_sweep(sc, ["paper", "periodic:10", "event:0.05,period=20"], syncs=(True, False), workers=2)
+    rows = run_sweep(sc, ["paper", "periodic:10", "event:0.05,period=20"], syncs=(True, False), workers=2,
+                     snn_modes=("predict",))
     assert [(r["schedule"], r["sync"]) for r in rows] == [
         ("paper", True), ("periodic:10", True), ("event:0.05,period=20", True),
         ("paper", False), ("periodic:10", False), ("event:0.05,period=20", False)]
@@ -90,12 +92,35 @@ def test_tiny_sweep_and_cli(tmp_path):
     # the schedules really changed: periodic:10 sends 8 references per UAV in 80 steps
     assert rows[1]["ref_msgs"] == 6 * 8
     res = CliRunner().invoke(app, ["sweep", "--scenario", "flock6", "--steps", "60", "--schedule", "paper",
-                                   "--schedule", "periodic:5", "--sync", "on", "--workers", "1",
+                                   "--schedule", "periodic:5", "--sync", "on", "--snn", "hold", "--workers", "1",
                                    "--out", str(tmp_path / "sw")])
     assert res.exit_code == 0, res.output
     data = json.loads((tmp_path / "sw" / "sweep.json").read_text())
     assert len(data["rows"]) == 2 and data["command"].startswith("neurotwin sweep")
     assert (tmp_path / "sw" / "sweep.png").stat().st_size > 5000
-    assert "| paper | on |" in (tmp_path / "sw" / "sweep.md").read_text()
+    assert "| paper | hold | on |" in (tmp_path / "sw" / "sweep.md").read_text()
     bad = CliRunner().invoke(app, ["sweep", "--steps", "10", "--schedule", "burst"])
     assert bad.exit_code == 2
+
+
+def test_best_by_tracking_compares_with_paper_on_the_hold_network() -> None:
+    def row(schedule: str, snn: str, saving: float, rmse: float, violations: int = 0) -> dict:
+        return {"schedule": schedule, "snn": snn, "sync": True, "saving": saving, "tracking_rmse_settled": rmse,
+                "safety_violations": violations, "deviation_max_m": 0.0}
+
+    rows = [row("paper", "hold", 0.79, 0.060), row("paper", "predict", 0.79, 0.058),
+            row("predict:0.1", "predict", 0.987, 0.057), row("predict:0.2", "predict", 0.99, 0.11),
+            row("event:0.05", "hold", 0.995, 0.05, violations=1)]
+    best, ref = best_by_tracking(rows, True)
+    assert ref["snn"] == "hold" and best["schedule"] == "predict:0.1"  # 0.2 tracks worse, event is unsafe
+    assert best_by_tracking(rows[1:], True) == (None, None)  # no paper/hold row to compare with
+
+
+def test_predict_kind_parses_and_runs() -> None:
+    assert parse_spec("predict:0.1,period=200,max_silence=200") == {
+        "kind": "predict", "threshold": 0.1, "period": 200, "max_silence": 200}
+    assert spec_label(parse_spec("predict:0.1,period=200")) == "predict:0.1,period=200"
+    sc = load_builtin("flock6").with_steps(120)
+    rows = run_sweep(sc, ["predict:0.1,period=20,max_silence=40"], syncs=(True,), workers=1)
+    assert [r["snn"] for r in rows] == ["predict", "hold"]
+    assert all(r["deviation_max_m"] == 0.0 for r in rows)  # the twin mirrors the edge: no deviation at all

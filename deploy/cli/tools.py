@@ -19,33 +19,55 @@ def sweep_cmd(
         "--schedule", help="KIND[:VALUE][,FIELD=VALUE...], e.g. paper, periodic:10, event:0.05,period=20 "
         "(repeatable; default: a built-in grid).")] = None,
     sync: Annotated[str, typer.Option("--sync", help="Twin sync: on, off or both.")] = "both",
+    snn: Annotated[str, typer.Option("--snn", help="Network mode: predict, hold or both.")] = "both",
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder (default runs/sweep-<scenario>-...).")] = None,
     workers: Annotated[int, typer.Option("--workers", min=1, max=2, help="Worker processes (spawn).")] = 2,
     no_plot: Annotated[bool, typer.Option("--no-plot", help="Skip sweep.png.")] = False,
 ) -> None:
     """Run a grid of reference schedules in-process; table, Pareto front and best schedule."""
     from deploy.launcher.runs import new_run_dir
-    from deploy.tools.sweep import DEFAULT_GRID, SpecError, best_schedule, markdown_table, run_sweep, write_sweep
+    from deploy.tools.sweep import (
+        DEFAULT_GRID,
+        SNN_MODES,
+        SpecError,
+        best_by_tracking,
+        best_schedule,
+        markdown_table,
+        run_sweep,
+        write_sweep,
+    )
 
     sc = load_scenario(scenario, scenario_file, seed, steps)
     syncs = {"on": (True,), "off": (False,), "both": (True, False)}.get(sync)
     if syncs is None:
         fail(f"--sync: must be on, off or both (got {sync!r})")
+    modes = {"both": SNN_MODES}.get(snn, (snn,))
+    if not set(modes) <= set(SNN_MODES):
+        fail(f"--snn: must be predict, hold or both (got {snn!r})")
     try:
-        rows = run_sweep(sc, schedule or list(DEFAULT_GRID), syncs, workers=workers)
+        rows = run_sweep(sc, schedule or list(DEFAULT_GRID), syncs, workers=workers, snn_modes=modes)
     except SpecError as exc:
         fail(str(exc))
     folder = new_run_dir(out, sc, "sweep")
     words = ["neurotwin sweep", f"--scenario-file {scenario_file}" if scenario_file else f"--scenario {sc.name}",
              f"--seed {seed}" if seed is not None else "", f"--steps {steps}" if steps else "",
-             *(f"--schedule {x}" for x in schedule or []), f"--sync {sync}"]
+             *(f"--schedule {x}" for x in schedule or []), f"--sync {sync}", f"--snn {snn}"]
     paths = write_sweep(folder, sc, rows, command=" ".join(w for w in words if w), plot=not no_plot)
     typer.echo(markdown_table(rows))
+    for m in modes:
+        for s in syncs:
+            b = best_schedule(rows, s, snn=m)
+            console.print(f"best ({m}, sync {'on' if s else 'off'}): " + (
+                f"{b['schedule']} saving {100 * b['saving']:.2f} %, max dev {b['deviation_max_m']:.4g} m" if b
+                else "none meets saving >= 95 % with max deviation <= paper's"))
     for s in syncs:
-        b = best_schedule(rows, s)
-        console.print(f"best (sync {'on' if s else 'off'}): " + (
-            f"{b['schedule']} saving {100 * b['saving']:.2f} %, max dev {b['deviation_max_m']:.4g} m" if b
-            else "none meets saving >= 95 % with max deviation <= paper's"))
+        b, ref = best_by_tracking(rows, s)
+        if ref is not None:
+            console.print(f"highest saving at RMSE <= paper/hold's {ref['tracking_rmse_settled']:.4f} (sync "
+                          f"{'on' if s else 'off'}): " + (
+                              f"{b['schedule']} ({b['snn']}) saving {100 * b['saving']:.2f} %, RMSE "
+                              f"{b['tracking_rmse_settled']:.4f}, max dev {b['deviation_max_m']:.4g} m" if b
+                              else "none"))
     console.print("written: " + ", ".join(str(p) for p in paths))
 
 
