@@ -24,7 +24,8 @@ the cloud re-anchors the twin to every telemetry batch, so the twin-edge deviati
 within a batch; with sync off the twin runs open loop and the deviation measures how well the SNN
 replays the cloud (``predict`` schedules mirror the edge's network: no deviation either way).
 
-Pure parts (`parse_spec`, `pareto_front`, `best_schedule`, `best_by_tracking`, `markdown_table`) are unit-tested;
+Pure parts (`parse_spec`, `pareto_front`, `best_schedule`, `best_by_tracking`, `markdown_table`) are
+unit-tested;
 `run_sweep` farms the runs out to at most 2 ``spawn`` worker processes.
 """
 
