@@ -10,7 +10,8 @@ optional ``:VALUE`` is the kind's main knob: the ``period`` in steps for ``paper
 cloud mirrors each edge's network and sends when its output drifts from u by more).
 ``FIELD=VALUE`` sets any other field of ``[schedule]``: ``continuous_steps``, ``period``,
 ``threshold``, ``max_silence``. Fields not given keep the scenario's values. For ``event`` and
-``predict`` the ``period`` is the lockstep batch length, i.e. how often the edge reports its telemetry (`common.clock.batch_plan`). Examples::
+``predict`` the ``period`` is the lockstep batch length, i.e. how often the edge reports its
+telemetry (`common.clock.batch_plan`). Examples::
 
     paper                     the scenario's paper schedule (50 continuous steps, then every 5)
     periodic:10               every 10th step
