@@ -154,6 +154,9 @@ class Lloyd:
 #: paper's reference period (every 5th step of 0.01 s), so the SNN can follow any change the
 #: envelope allows between two references of the paper's schedule.
 SLEW_TIME_S = 0.05
+#: How many times the law's jerk bound one step of the network can follow (chosen once: at the
+#: paper's deploy15 gains it asks the same as the swing in SLEW_TIME_S).
+JERK_MARGIN = 5.0
 #: predict mode: the fraction of a reference's prediction error one eq.-3 update removes (normalised
 #: LMS), and the fraction of the slow weights an update forgets (so what a jump of the law taught
 #: fades within a few references). Chosen once on deploy15, flock6 and swarm100 (README), not per scenario.
@@ -191,18 +194,29 @@ class SNN:
     learn_decay: float = LEARN_DECAY  # predict mode: the slow weights' decay per eq.-3 update
 
 
-def derived_decoder_scale(u_max: float, dt: float, neurons: int) -> float:
-    """The decoder scale sigma (D ~ sigma N(0, 1)) at which N neurons, each firing at most once per
-    step, move u_hat by u_max in `SLEW_TIME_S`.
+def derived_decoder_scale(control: Control, dt: float, neurons: int) -> float:
+    """The decoder scale sigma (D ~ sigma N(0, 1)) from the envelope, the law's gains and N: the
+    coarsest of two slew requirements, so the network can follow whatever the law can do.
 
     With D_i ~ sigma N(0, I), the neurons whose D_i points along the error (about half) each move
-    u_hat by sigma z^+ along it, so one step of all of them moves it by N sigma E[z^+] =
-    N sigma / sqrt(2 pi). Setting (SLEW_TIME_S / dt) N sigma / sqrt(2 pi) = u_max gives
-    sigma = sqrt(2 pi) u_max dt / (N SLEW_TIME_S). The spike count of a signal is then ~ its total
-    variation / (sigma / sqrt(2 pi)), so utilization (spikes / (N steps)) is ~ mean |du| per step /
-    (u_max dt / SLEW_TIME_S): the same for every N, dt and u_max at the same relative activity.
+    u_hat by sigma z^+ along it, so one step of all of them (each fires at most once a step) moves
+    it by N sigma E[z^+] = N sigma / sqrt(2 pi). Required:
+
+    - a swing across the whole envelope, u_max, within `SLEW_TIME_S` (one reference period of the
+      paper's schedule): sigma >= sqrt(2 pi) u_max dt / (N SLEW_TIME_S);
+    - `JERK_MARGIN` times the law's fastest continuous change inside the envelope, its jerk bound
+      |du/dt| <= max Kv u_max + max Kp v_max (eq. 7 with the velocity term, |u| <= u_max,
+      |v| <= v_max), per step: sigma >= sqrt(2 pi) JERK_MARGIN dt (Kv u_max + Kp v_max) / N.
+
+    The spike count of a signal is ~ its total variation / (sigma / sqrt(2 pi)), so utilization is
+    ~ the signal's mean |du| per step relative to that slew: the same for every N, dt and u_max at
+    the same relative activity. Finer than this, the refractory network lags the law's fast
+    changes and spends more spikes on them (measured, README); coarser, its quantisation floor
+    ~ sqrt(3) sigma / 2 grows.
     """
-    return math.sqrt(2.0 * math.pi) * u_max * dt / (neurons * SLEW_TIME_S)
+    swing = control.u_max / SLEW_TIME_S
+    jerk = JERK_MARGIN * (max(control.kv) * control.u_max + max(control.kp) * control.v_max)
+    return math.sqrt(2.0 * math.pi) * dt * max(swing, jerk) / neurons
 
 
 def derived_error_threshold(decoder_scale: float, n_out: int = 3) -> float:
@@ -380,7 +394,7 @@ def to_dict(scenario: Scenario) -> dict[str, Any]:
     snn = scenario.snn
     if snn.error_threshold == derived_error_threshold(snn.decoder_scale):
         del out["snn"]["error_threshold"]
-    if snn.decoder_scale == derived_decoder_scale(scenario.control.u_max, scenario.dt, snn.neurons):
+    if snn.decoder_scale == derived_decoder_scale(scenario.control, scenario.dt, snn.neurons):
         del out["snn"]["decoder_scale"]
     return _lists(out)
 
@@ -594,7 +608,7 @@ def _build(r: _Reader) -> Scenario:
     rn = r.sub("snn", required=True)
     neurons = rn.integer("neurons", ge=3, le=100_000)
     decoder_scale = (rn.number("decoder_scale", gt=0) if rn.has("decoder_scale")
-                     else derived_decoder_scale(control.u_max, dt, neurons))
+                     else derived_decoder_scale(control, dt, neurons))
     error_threshold = (rn.number("error_threshold", ge=0) if rn.has("error_threshold")
                        else derived_error_threshold(decoder_scale))
     snn = SNN(

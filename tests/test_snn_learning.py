@@ -10,12 +10,14 @@ import numpy as np
 import pytest
 
 from common.envelope import Envelope, fly_one
-from common.scenario import SNN, derived_decoder_scale
+from common.scenario import SNN, Control, derived_decoder_scale
 from common.snn import SpikeCodingNetwork
 
 DT, U_MAX, V_MAX, N = 0.01, 5.0, 2.0, 100
+LAW = Control(r_d=3.0, r_s=1.0, kp=(1.0, 1.0, 1.0), kv=(2.0, 2.0, 2.0), kc1=10.0, kc2=1.0, fov_deg=60.0,
+              u_max=U_MAX, v_max=V_MAX)
 PARAMS = SNN(neurons=N, dendrites=30, mu=1e-4, lam=1e-4, nu=1e-4, k=500.0, eta=0.01,
-             decoder_scale=derived_decoder_scale(U_MAX, DT, N), mode="predict")
+             decoder_scale=derived_decoder_scale(LAW, DT, N), mode="predict")
 
 
 def fly(params: SNN, period: int, steps: int, seed: int) -> tuple[float, float, int]:
