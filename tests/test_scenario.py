@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import textwrap
@@ -96,3 +97,22 @@ def test_cli_bad_scenario_file_exits_nonzero_without_traceback(tmp_path):
     missing = subprocess.run([sys.executable, "-m", "deploy.cli.main", "sim", "--scenario-file",
                               str(tmp_path / "missing.toml")], capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "cannot read scenario file" in missing.stderr
+
+
+def test_snn_scales_follow_the_envelope_unless_set():
+    """The decoder scale and the learning threshold derive from u_max, the gains, dt and N (the
+    built-in files set neither); a file may set them; an overridden envelope re-derives them."""
+    sc = sm.load_builtin("deploy15")
+    sigma = sc.snn.decoder_scale
+    assert sigma == sm.derived_decoder_scale(sc.control, sc.dt, sc.snn.neurons)
+    assert sc.snn.error_threshold == sm.derived_error_threshold(sigma) == math.sqrt(3) * sigma
+    assert sc.snn.mode == "predict"
+    # twice the envelope, twice the scale; twice the neurons, half of it
+    assert sc.with_overrides(control={"u_max": 10.0}).snn.decoder_scale == pytest.approx(2 * sigma)
+    assert sc.with_overrides(snn={"neurons": 200}).snn.decoder_scale == pytest.approx(sigma / 2)
+    # high gains: the law's jerk bound asks for more slew than the envelope's swing
+    fast = sc.with_overrides(control={"kv": [8.0, 8.0, 8.0]}).snn.decoder_scale
+    assert fast == pytest.approx(math.sqrt(2 * math.pi) * sc.dt * 5 * (8 * 5 + 1 * 2) / 100)
+    fixed = sc.with_overrides(snn={"decoder_scale": 0.01, "error_threshold": 0.2})
+    assert (fixed.snn.decoder_scale, fixed.snn.error_threshold) == (0.01, 0.2)
+    assert fixed.with_overrides(control={"u_max": 9.0}).snn.decoder_scale == 0.01  # set, so kept

@@ -15,7 +15,8 @@ from deploy.launcher.sim import baseline_sizes, run_sim
 
 REPORT_UAV_KEYS = {"id", "neurons", "spikes", "utilization", "weight_updates", "tracking_rmse",
                    "tracking_rmse_settled", "tracking_max_settled", "floor_rmse_settled", "floor_max_settled",
-                   "deviation_max_m", "deviation_final_m", "ref_msgs", "ref_bytes", "state_msgs", "state_bytes"}
+                   "deviation_max_m", "deviation_final_m", "ref_msgs", "ref_bytes", "state_msgs", "state_bytes",
+                   "saturated_dendrite_fraction"}
 REPORT_FLEET_KEYS = {"min_separation_m", "safety_violations", "min_obstacle_clearance_m", "formation_error_m",
                      "utilization_mean", "compute_saving_vs_ann", "bandwidth"}
 
@@ -78,3 +79,35 @@ def test_cli_sim_writes_report(tmp_path):
     assert bw["saving"] == pytest.approx(1 - bw["bytes"] / bw["baseline_bytes"])
     assert bw["baseline_bytes"] == 6 * 120 * (ref_b + state_b)
     assert (out / "flight.npz").stat().st_size > 0 and (out / "scenario.toml").exists()
+
+
+def test_cli_sim_snn_mode_and_saturated_dendrites(tmp_path):
+    """--snn-mode picks the network; report.json gives each UAV's saturated-dendrite fraction:
+    in range for predict mode (dendrites read the decoded rates), saturated for hold (raw counts)."""
+    fractions = {}
+    for mode in ("predict", "hold"):
+        out = tmp_path / mode
+        proc = subprocess.run([sys.executable, "-m", "deploy.cli.main", "sim", "--scenario", "deploy15", "--steps",
+                               "300", "--snn-mode", mode, "--out", str(out), "--quiet", "--no-report"],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        report = json.loads((out / "report.json").read_text())
+        fractions[mode] = [u["saturated_dendrite_fraction"] for u in report["uavs"]]
+        assert "mode = \"" + mode + "\"" in (out / "scenario.toml").read_text()
+    assert max(fractions["predict"]) < 0.2 < min(fractions["hold"])
+    bad = subprocess.run([sys.executable, "-m", "deploy.cli.main", "sim", "--scenario", "flock6", "--steps", "10",
+                          "--snn-mode", "replay"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "--snn-mode" in bad.stderr + bad.stdout and "Traceback" not in bad.stderr
+
+
+def test_prediction_schedule_mirrors_the_edges_exactly():
+    """Schedule predict: the cloud's mirror of each edge's network makes its twin the edge, bit for
+    bit (no re-anchoring needed), and references go out only when the edge's output drifts."""
+    sc = load_builtin("flock6").with_overrides(schedule={"kind": "predict", "threshold": 0.1, "period": 25,
+                                                         "max_silence": 50}).with_steps(400)
+    rec = run_sim(sc).record
+    assert np.array_equal(rec.twin_p, rec.edge_p) and np.array_equal(rec.twin_v, rec.edge_v)
+    sent = rec.ref_sent[1:]
+    assert 0 < sent.mean() < 0.5  # sparse: far fewer than one reference per step
+    gaps = np.diff(np.flatnonzero(rec.ref_sent[:, 0]))
+    assert gaps.max() <= 50  # the heartbeat

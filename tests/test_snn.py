@@ -210,3 +210,20 @@ def test_fast_matches_literal_predict(params: SNN) -> None:
     np.testing.assert_allclose(fast.r, slow.r, atol=1e-9)
     np.testing.assert_allclose(fast.V, slow.V, atol=1e-9)
     np.testing.assert_allclose(fast.Omega_s, slow.Omega_s, atol=1e-9)
+
+
+def test_predict_holds_its_output_when_not_driving() -> None:
+    """drive=False (a UAV that heard nothing for longer than its reference gap): the learned
+    dynamics stop moving the output, which holds (up to the rates' leak); the next reference does
+    not learn from the held stretch."""
+    net = SpikeCodingNetwork(PREDICT, DT, seed=4, n_in=3, u_scale=5.0)
+    for k in range(400):
+        net.step(signal(k) if (k < 50 or k % 10 == 0) else None, sensed_signal(k))
+    assert net.W.any()
+    held = net.u_hat.copy()
+    for k in range(400, 600):
+        out = net.step(None, sensed_signal(k), drive=False)
+    assert np.linalg.norm(out - held) <= np.linalg.norm(held) * (1 - net.a ** 200) + 1e-12
+    w, updates = net.W.copy(), net.weight_updates
+    net.step(signal(600), sensed_signal(600))
+    assert net.weight_updates == updates and np.array_equal(net.W, w)

@@ -7,7 +7,8 @@ from typing import Annotated
 
 import typer
 
-from deploy.cli.options import NoReport, Out, ScenarioFile, ScenarioName, Seed, Steps, load_scenario, progress_bar
+from common.scenario import SNN_MODES
+from deploy.cli.options import NoReport, Out, ScenarioFile, ScenarioName, Seed, Steps, fail, load_scenario, progress_bar
 from deploy.outputs.summary import finish_run
 
 
@@ -19,9 +20,16 @@ def sim(
     out: Out = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
     no_report: NoReport = False,
+    snn_mode: Annotated[str | None, typer.Option(
+        "--snn-mode", help="Override the scenario's [snn] mode: predict (the network learns how u evolves "
+        "between references) or hold (the earlier network, which holds its output).")] = None,
 ) -> None:
     """Run cloud and edge cores in one process (the reference run); write report.json, report.md, plots."""
     sc = load_scenario(scenario, scenario_file, seed, steps)
+    if snn_mode is not None:
+        if snn_mode not in SNN_MODES:
+            fail(f"--snn-mode: must be one of {', '.join(SNN_MODES)} (got {snn_mode!r})")
+        sc = sc.with_overrides(snn={"mode": snn_mode})
     from deploy.launcher.sim import run_sim
 
     t0 = time.perf_counter()
