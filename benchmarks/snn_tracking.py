@@ -29,6 +29,7 @@ from common.scenario import SNN, load_builtin
 from common.snn import SpikeCodingNetwork
 
 DT = 0.01
+U_MAX, V_MAX = 5.0, 2.0  # the envelope the built-in scenarios' decoder scales are derived from
 
 
 def target(kind: str, t: float, bump: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
@@ -52,7 +53,7 @@ def run_signal(kind: str, seed: int, params: SNN, literal_costs: bool = False) -
     p = rng.uniform(1.0, 5.0) * direction / np.linalg.norm(direction)
     v = np.zeros(3)
     bump = (rng.uniform(0.5, 1.0) * rng.choice([-1.0, 1.0]), rng.uniform(28.0, 30.0), rng.uniform(2.0, 4.0))
-    net = SpikeCodingNetwork(params, DT, 3, seed=[seed, 11], literal_costs=literal_costs)
+    net = SpikeCodingNetwork(params, DT, 3, seed=[seed, 11], literal_costs=literal_costs, n_in=3, u_scale=U_MAX)
     err = np.zeros(steps)
     err_hold = np.zeros(steps)
     u_hold = np.zeros(3)
@@ -62,7 +63,7 @@ def run_signal(kind: str, seed: int, params: SNN, literal_costs: bool = False) -
         sent = k < 50 or k % 5 == 0
         if sent:
             u_hold = u
-        u_hat = net.step(u if sent else None)
+        u_hat = net.step(u if sent else None, v / V_MAX)  # predict mode: the velocity as input current
         err[k] = np.linalg.norm(u - u_hat)
         err_hold[k] = np.linalg.norm(u - u_hold)
         p, v = integrate(p, v, u_hat, DT)
@@ -78,14 +79,14 @@ def run_signal(kind: str, seed: int, params: SNN, literal_costs: bool = False) -
 def us_per_step(n: int, params: SNN, steps: int = 3000) -> tuple[float, float, float, float]:
     """Median wall time and mean counted ops of quiet steps (no reference, no spike) and of active
     steps (a reference arrived) at N neurons, tracking a smooth signal on the paper's schedule."""
-    net = SpikeCodingNetwork(dataclasses.replace(params, neurons=n), DT, 3, seed=1)
+    net = SpikeCodingNetwork(dataclasses.replace(params, neurons=n), DT, 3, seed=1, n_in=3, u_scale=U_MAX)
     quiet_t, active_t, quiet_ops, active_ops = [], [], [], []
     for k in range(steps):
         t = k * DT
         sent = k < 50 or k % 5 == 0
         u = np.array([np.sin(0.5 * t), np.cos(0.3 * t), 0.5 * np.sin(0.7 * t)])
         t0 = time.perf_counter()
-        net.step(u if sent else None)
+        net.step(u if sent else None, np.zeros(3))
         elapsed = time.perf_counter() - t0
         if k < 100:
             continue
