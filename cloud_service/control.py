@@ -341,8 +341,8 @@ def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, d: np.ndarray,
     for k_ob in np.unique(ok):
         rows = np.flatnonzero(ok == k_ob)
         ob = obstacles[int(k_ob)]
-        lo, hi = ob.bounds(-math.inf, math.inf)
-        extent = float(np.max(np.minimum(hi - lo, 1e6)))
+        lo, hi = ob.bounds()
+        extent = float(np.max(hi[:2] - lo[:2]))  # the search moves horizontally (s - f has no z)
         k_max = int(math.ceil(2.0 * (extent + control.r_d) / step)) + 1
         kk = np.arange(1, k_max + 1, dtype=np.float64)
         cand = p[ui[rows]][:, None, :] + kk[None, :, None] * disp_dir[rows][:, None, :]  # (m, K, 3)
@@ -575,14 +575,15 @@ def control_terms(
     control: Control,
     obstacles: Sequence[Obstacle] = (),
     room: Room | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(u_form, u_safe), both (n, 3): eq. 7 toward the targets (Table 2's waypoints replacing the
-    targets of UAVs that detect an obstacle) and the safety terms: eq. 8-9 between UAVs, our
-    eq. 8-9 against obstacle surfaces (``control.obstacle_repulsion``) and against the room's
-    faces (``room``; the geofence)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u_form, u_pairs, u_surfaces), each (n, 3): eq. 7 toward the targets (Table 2's waypoints
+    replacing the targets of UAVs that detect an obstacle), eq. 8-9 between UAVs, and our eq. 8-9
+    against obstacle surfaces (``control.obstacle_repulsion``) and the room's faces (``room``; the
+    geofence)."""
     p, v = _as_array(p), _as_array(v)
     use_targets = _as_array(targets)
-    u_safe = _pair_terms(p, v, control)
+    u_pairs = _pair_terms(p, v, control)
+    u_surf = np.zeros_like(u_pairs)
     if obstacles:
         d, normal = geometry.obstacle_surface(p, obstacles)
         # detection needs d < r_d and the safety term d < r_o < r_d: when no UAV is that close to
@@ -590,10 +591,44 @@ def control_terms(
         if _ANY(d < control.r_d, axis=None):
             use_targets, _ = _waypoints(p, v, use_targets, d, normal, obstacles, control)
             if control.obstacle_repulsion:
-                u_safe = u_safe + _surface_push(v, d, normal, control)
+                u_surf = _surface_push(v, d, normal, control)
     if room is not None:
-        u_safe = u_safe + wall_repulsion(p, v, room, control)
-    return formation_control(p, v, use_targets, v_ref, control.kp, control.kv), u_safe
+        u_surf = u_surf + wall_repulsion(p, v, room, control)
+    return formation_control(p, v, use_targets, v_ref, control.kp, control.kv), u_pairs, u_surf
+
+
+def prioritised(u_pairs: np.ndarray, u_surf: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
+    """The three terms inside u_max with the safety terms first (plain eq. 10 wherever the sum
+    fits, and with no limit).
+
+    Elsewhere each safety term is saturated on its own, P = sat(u_pairs) (eq. 8-9 between UAVs)
+    and S = sat(u_surf) (obstacles, walls, floor, ceiling), and they act together, s = sat(P + S):
+    a UAV squeezed between a neighbour and a wall is held between them instead of being pushed
+    into either. The formation gets only the budget neither uses, u_max - min(u_max, |P| + |S|),
+    without its part that pulls against s (`saturate_with_priority`): a UAV whose safety terms
+    are both at the limit is not steered by the formation at all.
+    """
+    total = u_pairs + u_surf + u_form
+    if u_max <= 0:
+        return total
+    over = _sqnorm(total) > u_max * u_max
+    if not _ANY(over, axis=None):
+        return total
+    P = saturate(u_pairs[over], u_max)
+    S = saturate(u_surf[over], u_max)
+    used = np.minimum(np.sqrt(_sqnorm(P)) + np.sqrt(_sqnorm(S)), u_max)
+    out = total.copy()
+    out[over] = _add_within(saturate(P + S, u_max), u_form[over], u_max - used)
+    return saturate(out, u_max)  # rounding: never a hair above u_max
+
+
+def _add_within(s: np.ndarray, f: np.ndarray, budget: np.ndarray) -> np.ndarray:
+    """s + alpha f', f' = f without its part against s, alpha = min(1, budget / |f'|)."""
+    s2 = _sqnorm(s)
+    against = np.minimum(_dot_rows(s, f), 0.0)
+    f = f - (against / np.maximum(s2, _EPS))[:, None] * s
+    alpha = np.minimum(1.0, budget / np.maximum(np.sqrt(_sqnorm(f)), _EPS))
+    return s + alpha[:, None] * f
 
 
 def control_law(
@@ -606,13 +641,13 @@ def control_law(
     room: Room | None = None,
 ) -> np.ndarray:
     """Eq. 10 inside the envelope: u = u_f + u_c (+ our obstacle and wall terms), (n, 3), with
-    |u_i| <= ``control.u_max`` and the safety terms first (`saturate_with_priority`).
+    |u_i| <= ``control.u_max`` and the safety terms first (`prioritised`).
 
     ``targets`` are the formation targets c_v (eq. 7), ``v_ref`` the flock velocity ((3,) or
     (n, 3)). Detected obstacles replace targets by avoidance waypoints (Table 2).
     """
-    u_form, u_safe = control_terms(p, v, targets, v_ref, control, obstacles, room)
-    return saturate_with_priority(u_safe, u_form, control.u_max)
+    u_form, u_pairs, u_surf = control_terms(p, v, targets, v_ref, control, obstacles, room)
+    return prioritised(u_pairs, u_surf, u_form, control.u_max)
 
 
 def min_pair_distance(p: np.ndarray) -> float:
