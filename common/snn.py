@@ -8,10 +8,33 @@ The paper's network (Section II.A):
     Omega_s' = eta psi(r) (D^T e)^T        (applied when |e| > error_threshold)      (3)
     psi(r) = tanh(M^T r + theta),   T_i = (|D_i|^2 + nu + mu) / 2,   Omega_f = D^T D + mu I
 
+Two modes (``SNN.mode``). ``hold`` is the network above as printed. ``predict`` (the default)
+makes eq. 2's slow connections learn the *dynamics* of the signal, following spike-coding
+networks that learn dynamical systems -- Boerlin, Machens and Deneve 2013 (slow connections
+``D^T A D`` implement ``x' = A x`` in a balanced spike-coding network), Bourdoukan and Deneve 2015
+(those connections learned by a local rule, error times presynaptic activity, with error
+feedback) and Alemi, Machens, Deneve and Slotine 2018 (nonlinear dynamics through nonlinear
+dendrites ``psi`` and the same kind of rule) -- so that between references the output follows
+how u would evolve (eq. 7: u' = -Kp v - Kv u + Kp v_flock) instead of holding:
+
+    Omega_s phi,  phi = [psi(r), u_hat / u_scale, x, 1]                               (2')
+    psi(r) = tanh(M^T r + theta),  M = D^T A,  A ~ dendrite_scale N(0, 1) / u_scale
+
+the slow connections act on the dendrites, on the network's own rates read through the decoder
+(linearly), on input currents ``x`` from what the edge senses (its velocity / v_max) and on a
+bias; ``M = D^T A`` makes the dendrites read the rates through the decoder (M^T r = A^T u_hat),
+so they stay in their working range (|input| <= ~3) however many spikes r has counted (hold's
+M ~ N(0, 1) on the raw counts saturates 95-99 % of dendrite-steps). In the derivative form the
+issue's "position relative to where the last reference found it" and "time since that
+reference" enter through their rates of change: v and the bias.
+
 Discretisation (ours; the paper gives none). One call of `step` advances dt:
 
-1. Slow drive and leak. ``V <- a V + dt Omega_s psi(r)`` with ``a = exp(-lam dt)``, psi taken at the
-   r of the start of the step; then ``r <- a r`` (exact decay of the synaptic kernel between spikes).
+1. Slow drive and leak. ``V <- a V + dt Omega_s psi(r)`` (predict: ``Omega_s phi``, phi at the
+   start of the step) with ``a = exp(-lam dt)``, psi taken at the r of the start of the step; then
+   ``r <- a r`` (exact decay of the synaptic kernel between spikes). Predict, with ``drive=False``
+   (an edge that has heard nothing for longer than the reference gap it learned on): no slow drive,
+   the output holds.
 2. Error feedback, only at a step where a reference u arrived. The membrane is kept in spike-coding
    form, ``V = D^T e - mu' r`` being the value the greedy optimum of eq. 1 needs. The feedback term
    k D^T e of eq. 2 *relaxes* V toward that value with the exact per-step gain of a first-order lag,
@@ -24,6 +47,14 @@ Discretisation (ours; the paper gives none). One call of `step` advances dt:
    starts at 0, so we keep ``Omega_s = D^T W`` exactly with ``W += eta dt outer(e, psi)``.
    With the paper's eta (1e-2, 1e-3) the learned drive stays small: between references the
    network mostly holds its output, like a coder that holds the last u, plus its spike floor.
+   Predict: the rule is eq. 3's, error times presynaptic activity, with the presynaptic activity
+   the trace ``z = sum dt phi`` over the steps since the last reference (the activity that made
+   this error: u_hat moved by W z since then, so -e z^T is the exact gradient of |e|^2 / 2 in W),
+   normalised by |z|^2 (normalised least mean squares) and robust to the law's jumps:
+   ``W <- (1 - learn_decay) W + learn_gain e' z^T / |z|^2``, ``e' = e min(1, LEARN_CLIP thr / |e|)``,
+   at each reference with |e| > error_threshold whose interval was driven; the trace then
+   restarts. (The paper's eta, in these units ~1e4 below a rate that learns within a run, is
+   hold mode's.)
 4. Greedy spiking (Boerlin-style) with a refractory step: while some neuron that has not fired
    in this step has ``V_i - T_i > 0``, the arg-max of them fires one spike, a Dirac delta:
    ``r_i += 1``, ``V -= Omega_f[:, i]`` (its fast-weight column), u_hat += D_i. The membrane is
@@ -46,7 +77,8 @@ The paper's D ~ N(0, 1) with r += dt per spike is decoder_scale = dt here. With 
 (``literal_costs=True``) the floor (nu + mu) / (2 |D_i|) swamps the signal and RMSE is 60-75x the
 hold coder's (benchmarks/snn_tracking.py --literal-costs). The residual error left after the
 greedy loop is ~|D_i|/2 + nu'/(2 |D_i|): the quantisation floor against the spike count; the
-scenario files choose decoder_scale on that trade-off.
+scale follows from the envelope (`common.scenario.derived_decoder_scale`: the slew the
+refractory network needs to follow the law) unless a scenario sets it.
 
 Cost follows activity (the fast core). r, M^T r and D r are kept as ``scale * base`` so a step's
 decay is one scalar multiply and a spike updates one entry / one row. Between materialisations V
