@@ -445,36 +445,6 @@ def saturate(u: np.ndarray, u_max: float) -> np.ndarray:
     return u * np.minimum(1.0, u_max / np.maximum(norm, _EPS))
 
 
-def saturate_with_priority(u_safe: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
-    """|u_i| <= u_max with the safety terms first (no-op when u_max <= 0).
-
-    Where eq. 10's sum u_safe + u_form fits in u_max it is flown as is. Elsewhere the safety term
-    is saturated first, s = sat(u_safe), the formation loses the part that pulls against s
-    (f' = u_form - min(u_form . s^, 0) s^: a formation pull cannot cancel or flip a safety term at
-    the limit) and gets what is left of the budget: u = s + alpha f', alpha in [0, 1] the largest
-    with |u| <= u_max, alpha = (-s.f' + sqrt((s.f')^2 - |f'|^2 (|s|^2 - u_max^2))) / |f'|^2.
-    """
-    safe, f = _as_array(u_safe), _as_array(u_form)
-    total = safe + f
-    if u_max <= 0:
-        return total
-    over = _sqnorm(total) > u_max * u_max
-    if not _ANY(over, axis=None):
-        return total
-    so = saturate(safe[over], u_max)
-    fo = f[over]
-    s2 = _sqnorm(so)
-    against = np.minimum(_dot_rows(so, fo), 0.0)
-    fo = fo - (against / np.maximum(s2, _EPS))[:, None] * so
-    a = _sqnorm(fo)
-    b = _dot_rows(so, fo)  # >= 0
-    c = s2 - u_max * u_max  # <= 0: s is saturated
-    alpha = np.clip((-b + np.sqrt(np.maximum(b * b - a * c, 0.0))) / np.maximum(a, _EPS), 0.0, 1.0)
-    out = total.copy()
-    out[over] = so + alpha[:, None] * fo
-    return saturate(out, u_max)  # rounding: never a hair above u_max
-
-
 # --------------------------------------------------------------------------- scalar path
 # For a small fleet the vectorised functions above are dominated by per-call numpy overhead on
 # (n, 3) arrays. `_control_law_scalar` evaluates the same equations in plain Python floats: the
@@ -597,38 +567,50 @@ def control_terms(
     return formation_control(p, v, use_targets, v_ref, control.kp, control.kv), u_pairs, u_surf
 
 
-def prioritised(u_pairs: np.ndarray, u_surf: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
-    """The three terms inside u_max with the safety terms first (plain eq. 10 wherever the sum
-    fits, and with no limit).
+def _busy(x: np.ndarray, u_max: float) -> np.ndarray:
+    """How hard a saturated safety term works, (m,) in [0, 1]: 0 up to half the budget, 1 at it."""
+    return np.clip(2.0 * np.sqrt(_sqnorm(x)) / u_max - 1.0, 0.0, 1.0)
 
-    Elsewhere each safety term is saturated on its own, P = sat(u_pairs) (eq. 8-9 between UAVs)
-    and S = sat(u_surf) (obstacles, walls, floor, ceiling), and they act together, s = sat(P + S):
-    a UAV squeezed between a neighbour and a wall is held between them instead of being pushed
-    into either. The formation gets only the budget neither uses, u_max - min(u_max, |P| + |S|),
-    without its part that pulls against s (`saturate_with_priority`): a UAV whose safety terms
-    are both at the limit is not steered by the formation at all.
+
+def _without_pull_against(f: np.ndarray, x: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """``f`` less ``weight`` times its part against the direction of ``x`` (row-wise)."""
+    x2 = _sqnorm(x)
+    against = np.minimum(_dot_rows(f, x), 0.0)
+    return f - (weight * against / np.maximum(x2, _EPS))[:, None] * x
+
+
+def prioritised(u_pairs: np.ndarray, u_surf: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
+    """The three terms inside u_max with the safety terms first; continuous in its inputs (no
+    jump for the edges' networks to chase); plain eq. 10 while the sum fits and neither safety
+    term uses more than half the budget, and with no limit.
+
+    Each safety term is saturated on its own, P = sat(u_pairs) (eq. 8-9 between UAVs) and
+    S = sat(u_surf) (obstacles, walls, floor, ceiling), and they act together, s = sat(P + S): a UAV
+    squeezed between a neighbour and a wall is held between them. The formation loses the part of
+    its pull against P and against S in proportion to how hard each works (`_busy`: none below
+    half the budget, all of it at the limit), and gets the largest share alpha in [0, 1] of what
+    is left with |s + alpha f'| <= u_max:
+    alpha = (-s.f' + sqrt((s.f')^2 - |f'|^2 (|s|^2 - u_max^2))) / |f'|^2.
     """
     total = u_pairs + u_surf + u_form
     if u_max <= 0:
         return total
-    over = _sqnorm(total) > u_max * u_max
-    if not _ANY(over, axis=None):
+    P = saturate(u_pairs, u_max)
+    S = saturate(u_surf, u_max)
+    wp, ws = _busy(P, u_max), _busy(S, u_max)
+    rows = (_sqnorm(total) > u_max * u_max) | (wp > 0.0) | (ws > 0.0)
+    if not _ANY(rows, axis=None):
         return total
-    P = saturate(u_pairs[over], u_max)
-    S = saturate(u_surf[over], u_max)
-    used = np.minimum(np.sqrt(_sqnorm(P)) + np.sqrt(_sqnorm(S)), u_max)
+    P, S, wp, ws = P[rows], S[rows], wp[rows], ws[rows]
+    s = saturate(P + S, u_max)
+    f = _without_pull_against(_without_pull_against(u_form[rows], P, wp), S, ws)
+    a = _sqnorm(f)
+    b = _dot_rows(s, f)
+    c = _sqnorm(s) - u_max * u_max  # <= 0
+    alpha = np.clip((-b + np.sqrt(np.maximum(b * b - a * c, 0.0))) / np.maximum(a, _EPS), 0.0, 1.0)
     out = total.copy()
-    out[over] = _add_within(saturate(P + S, u_max), u_form[over], u_max - used)
+    out[rows] = s + alpha[:, None] * f
     return saturate(out, u_max)  # rounding: never a hair above u_max
-
-
-def _add_within(s: np.ndarray, f: np.ndarray, budget: np.ndarray) -> np.ndarray:
-    """s + alpha f', f' = f without its part against s, alpha = min(1, budget / |f'|)."""
-    s2 = _sqnorm(s)
-    against = np.minimum(_dot_rows(s, f), 0.0)
-    f = f - (against / np.maximum(s2, _EPS))[:, None] * s
-    alpha = np.minimum(1.0, budget / np.maximum(np.sqrt(_sqnorm(f)), _EPS))
-    return s + alpha[:, None] * f
 
 
 def control_law(

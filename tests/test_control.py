@@ -20,8 +20,8 @@ from cloud_service.control import (
     min_pair_distance,
     obstacle_clearance,
     obstacle_waypoints,
+    prioritised,
     saturate,
-    saturate_with_priority,
 )
 from cloud_service.formation import FormationPlan
 from common.dynamics import integrate
@@ -186,25 +186,41 @@ def test_control_law_is_eq10_without_a_limit_and_saturates_with_one():
 @given(st.integers(0, 2**32 - 1), st.floats(0.1, 20.0))
 def test_saturation_gives_the_safety_terms_priority(seed, u_max):
     rng = np.random.default_rng(seed)
-    safe, form = rng.normal(0.0, 10.0, (2, 8, 3))
-    form[0] = -2.0 * safe[0]  # a formation pull straight against the safety term
-    u = saturate_with_priority(safe, form, u_max)
+    pairs, surf, form = rng.normal(0.0, 10.0, (3, 8, 3)) * rng.uniform(0.01, 1.0, (3, 8, 1))
+    form[0] = -2.0 * pairs[0]  # a formation pull straight against the pairs' term
+    surf[0] = 0.0
+    u = prioritised(pairs, surf, form, u_max)
     norms = np.linalg.norm(u, axis=1)
     assert (norms <= u_max * (1 + 1e-12)).all()
-    fits = np.linalg.norm(safe + form, axis=1) <= u_max
-    assert np.allclose(u[fits], (safe + form)[fits])  # eq. 10 where the envelope allows it
-    s = saturate(safe, u_max)[~fits]
+    quiet = (np.linalg.norm(pairs, axis=1) <= u_max / 2) & (np.linalg.norm(surf, axis=1) <= u_max / 2)
+    fits = quiet & (np.linalg.norm(pairs + surf + form, axis=1) <= u_max)
+    assert np.allclose(u[fits], (pairs + surf + form)[fits])  # eq. 10 where the envelope allows it
+    # a pairs' term at the limit, alone: the UAV gets it in full, the formation only across it
+    at_limit = (np.linalg.norm(pairs, axis=1) >= u_max) & ~np.any(surf, axis=1)
+    s = saturate(pairs, u_max)[at_limit]
     hat = s / np.linalg.norm(s, axis=1, keepdims=True)
-    along = np.einsum("ij,ij->i", u[~fits], hat)
-    assert (along >= np.linalg.norm(s, axis=1) - 1e-9).all()  # the safety term is never weakened
-    side = u[~fits] - along[:, None] * hat  # the formation only adds across it, never beyond its share
-    f = form[~fits]
-    f_side = f - np.einsum("ij,ij->i", f, hat)[:, None] * hat
-    assert np.allclose(np.cross(side, f_side), 0.0, atol=1e-6)
-    assert (np.linalg.norm(side, axis=1) <= np.linalg.norm(f_side, axis=1) + 1e-9).all()
-    # the budget is used: |u| = u_max unless the whole (non-opposing) formation fitted
-    full = np.isclose(norms[~fits], u_max)
-    assert (full | np.isclose(np.linalg.norm(side, axis=1), np.linalg.norm(f_side, axis=1))).all()
+    assert (np.einsum("ij,ij->i", u[at_limit], hat) >= u_max * (1 - 1e-9)).all()
+    # squeezed: both terms at the limit, opposite: neither pushes the UAV into the other's side
+    squeezed = prioritised(np.array([[3 * u_max, 0.0, 0.0]]), np.array([[-3 * u_max, 0.0, 0.0]]),
+                           np.array([[10 * u_max, 0.0, 0.0]]), u_max)
+    assert np.allclose(squeezed, 0.0)
+
+
+def test_priority_is_continuous():
+    """No jump for the edges' networks to chase: along a path through the saturation boundary
+    (the terms scaled by t), the largest change between neighbouring samples shrinks as the
+    sampling gets finer (a jump would stay; the share's square root at a tangent shrinks too)."""
+    rng = np.random.default_rng(3)
+    u_max = 5.0
+
+    def largest_step(pairs, surf, form, n):
+        us = np.array([prioritised(t * pairs, t * surf, t * form, u_max)[0] for t in np.linspace(0.0, 4.0, n)])
+        return float(np.linalg.norm(np.diff(us, axis=0), axis=1).max())
+
+    for _ in range(40):
+        terms = rng.normal(0.0, 3.0, (3, 1, 3))
+        coarse, fine = largest_step(*terms, 1001), largest_step(*terms, 16001)
+        assert fine <= 0.6 * coarse or fine < 1e-3, (coarse, fine)
 
 
 def test_metrics():
