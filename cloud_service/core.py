@@ -100,10 +100,13 @@ class CloudCore:
         if not self.takeoff.done:
             u[~self.takeoff.update(self.twin.p, targets[:, 2])] = 0.0  # held on its pad until its wave goes
             climbing = self.takeoff.climbing & self.active
-            if climbing.any():
+            blend = self.takeoff.handing_over & self.active
+            if climbing.any() or blend.any():
                 goal = np.broadcast_to(self.takeoff.goal(targets[:, 2]), (sc.n_uavs,))
-                u[climbing] = climb_reference(self.twin.p[climbing], self.twin.v[climbing], goal[climbing],
-                                              sc.control, sc.dt)
+                ramp = climbing | blend
+                climb = climb_reference(self.twin.p[ramp], self.twin.v[ramp], goal[ramp], sc.control, sc.dt)
+                w = np.where(climbing[ramp], 0.0, self.takeoff.law_weight[ramp])[:, None]
+                u[ramp] = (1.0 - w) * climb + w * u[ramp]
         mirror = self.mirror
         send = self.schedule.select(step, u, self.active, None if mirror is None else mirror.u_hat)
         if mirror is None:

@@ -14,9 +14,9 @@ wave's wait (a target right above a pad would otherwise hold the rest back forev
 A released UAV first *climbs*: straight up from its pad (horizontal velocity damped, eq. 7's
 climb at half v_max, inside u_max) until it is `climb_height` above the floor, where the floor's
 safety term leaves half the budget to the rest of the law, or at a lower target's altitude.
-Only then does the full law (formation, eq. 8-9, walls) steer it. UAVs of one wave climb side by
-side at their pads' horizontal distance (>= r_s), so they cannot meet; a UAV flying past a
-climbing one avoids it like any neighbour. Without the climb a UAV on a pad near a wall or a
+Only then does the full law (formation, eq. 8-9, walls) steer it, blended in over ``HANDOVER_S``.
+UAVs of one wave climb side by side at their pads' horizontal distance (>= r_s), so they cannot
+meet; a UAV flying past a climbing one avoids it like any neighbour. Without the climb a UAV on a pad near a wall or a
 neighbour would be pushed sideways along the floor by a saturated safety term with no budget
 left to leave it.
 
@@ -33,6 +33,10 @@ import numpy as np
 from common.scenario import Control, surface_range
 
 _EPS = 1e-12
+
+#: After a climb the full law takes over linearly within this time (s): the climb's braking
+#: reference and the law's first one differ by up to ~1.5 u_max, too much for one step.
+HANDOVER_S = 0.25
 
 #: Longest wait (s) for the previous waves to clear the pads before the next wave goes anyway.
 WAVE_TIMEOUT_S = 4.0
@@ -109,10 +113,18 @@ class TakeoffPlan:
         self.climb_height = climb_height
         self._to_climb = self.pads[:, 2] - floor < climb_height  # (n,) still to climb or climbing
         self._climbing = self._to_climb & self.released
+        # (n,) the full law's weight after a climb: 0 when the climb ends, 1 after HANDOVER_S
+        self.law_weight = np.where(self._to_climb, 0.0, 1.0)
+        self._weight_step = min(1.0, dt / HANDOVER_S)
 
     @property
     def done(self) -> bool:
-        return self.current >= self.n_waves - 1 and not self._to_climb.any()
+        return self.current >= self.n_waves - 1 and not self._to_climb.any() and bool(np.all(self.law_weight >= 1.0))
+
+    @property
+    def handing_over(self) -> np.ndarray:
+        """(n,) bool: climbed, and the full law not yet at full weight (`law_weight`)."""
+        return ~self._to_climb & (self.law_weight < 1.0)
 
     def _column_gaps(self, flying: np.ndarray, pads: np.ndarray) -> np.ndarray:
         """(f, w) distances from flying UAVs to the climb columns of waiting pads: the vertical
@@ -142,12 +154,16 @@ class TakeoffPlan:
         self.released = np.ones_like(self.released)
         self._to_climb = np.zeros_like(self._to_climb)
         self._climbing = self._to_climb
+        self.law_weight = np.ones_like(self.law_weight)
 
     def update(self, positions: np.ndarray, target_z: np.ndarray | None = None) -> np.ndarray:
         """Release the next wave when the flying UAVs are clear of the occupied pads (or its wait
         timed out), end the climbs that reached their `goal` (``target_z`` (n,): the targets'
         altitudes); returns ``released`` (n,) bool (read it, do not
         modify it)."""
+        over = ~self._to_climb & (self.law_weight < 1.0)
+        if over.any():
+            self.law_weight[over] = np.minimum(1.0, self.law_weight[over] + self._weight_step)
         if self._to_climb.any():
             height = positions[:, 2] - self.floor
             self._to_climb = self._to_climb & ~(self.released & (height >= self.goal(target_z) - self.floor - 1e-3))

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from cloud_service.control import wall_repulsion
 from cloud_service.core import CloudCore
-from cloud_service.takeoff import WAVE_TIMEOUT_S, TakeoffPlan, climb_height, climb_reference, waves
+from cloud_service.takeoff import HANDOVER_S, WAVE_TIMEOUT_S, TakeoffPlan, climb_height, climb_reference, waves
 from common import scenario as sm
 from common.envelope import Envelope, fly
 from common.records import min_separation_series
@@ -129,7 +129,13 @@ def test_climbs_end_at_their_goal():
     assert not plan.done
     pos[1, 2] = 0.6
     plan.update(pos, target_z=np.array([2.0, 0.6, 2.0]))  # a target below the climb height ends it there
-    assert not plan.climbing.any() and plan.done
+    assert not plan.climbing.any() and not plan.done and plan.handing_over[1]
+    handover = int(np.ceil(HANDOVER_S / 0.01))  # the full law blended in, then take-off is over
+    weights = []
+    for _ in range(handover):
+        plan.update(pos, target_z=np.array([2.0, 0.6, 2.0]))
+        weights.append(plan.law_weight[1])
+    assert np.all(np.diff(weights) > 0) and weights[-1] == 1.0 and plan.done and not plan.handing_over.any()
     late = TakeoffPlan(pads, r_s=1.0, dt=0.01, climb_height=1.0)
     late.release_all()
     assert late.released.all() and not late.climbing.any() and late.done
