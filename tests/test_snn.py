@@ -1,4 +1,4 @@
-"""The edge SNN core (edge_agent/snn.py, eq. 1-3): exactness, tracking, stability, cost, checkpoints."""
+"""The edge SNN core (common/snn.py, eq. 1-3): exactness, tracking, stability, cost, checkpoints."""
 
 from __future__ import annotations
 
@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 
 from common.scenario import SNN
-from edge_agent.snn import LiteralSpikeCodingNetwork, SpikeCodingNetwork
+from common.snn import LiteralSpikeCodingNetwork, SpikeCodingNetwork
 
 DT = 0.01
 # Tables 3 and 5 with the decoder scales of deploy15.toml / flock6.toml (spelled out so these tests
 # do not move when a scenario file is edited)
-TABLE3 = SNN(neurons=100, dendrites=30, mu=1e-4, lam=1e-4, nu=1e-4, k=500.0, eta=0.01, decoder_scale=0.002)
-TABLE5 = SNN(neurons=150, dendrites=30, mu=1e-3, lam=5e-3, nu=1e-3, k=500.0, eta=0.001, decoder_scale=0.003)
+TABLE3 = SNN(neurons=100, dendrites=30, mu=1e-4, lam=1e-4, nu=1e-4, k=500.0, eta=0.01, decoder_scale=0.002,
+             error_threshold=0.05)
+TABLE5 = SNN(neurons=150, dendrites=30, mu=1e-3, lam=5e-3, nu=1e-3, k=500.0, eta=0.001, decoder_scale=0.003,
+             error_threshold=0.05)
 
 
 def paper_sent(k: int) -> bool:
@@ -55,6 +57,22 @@ def test_fast_matches_literal(params: SNN) -> None:
         assert between > 0  # the learned drive alone made neurons fire
 
 
+def test_one_spike_per_neuron_per_step() -> None:
+    """A large jump of u: the refractory rule spreads the spikes over steps, never two per neuron."""
+    fast = SpikeCodingNetwork(TABLE5, DT, seed=8)
+    slow = LiteralSpikeCodingNetwork(TABLE5, DT, seed=8)
+    u = np.array([3.0, -2.0, 1.0])
+    counts = []
+    for _ in range(40):
+        np.testing.assert_allclose(fast.step(u), slow.step(u), rtol=0, atol=1e-9)
+        fired = fast.fired_last_step
+        assert len(np.unique(fired)) == fired.size == fast.spikes_last_step
+        counts.append(fast.spikes_last_step)
+    assert fast.spikes_total == slow.spikes_total
+    assert counts[0] < TABLE5.neurons and sum(c > 0 for c in counts) > 3  # spread over several steps
+    assert np.linalg.norm(u - fast.u_hat) < 0.02  # and still reaches u
+
+
 def test_tracks_known_signal_sparsely() -> None:
     """Bounded error (within 1.5x of a coder that holds each received u) at < 10 % utilization."""
     net = SpikeCodingNetwork(TABLE3, DT, seed=1)
@@ -72,12 +90,12 @@ def test_tracks_known_signal_sparsely() -> None:
 def test_quiet_steps_cost_little() -> None:
     """Counted ops: a quiet step (no reference, no spike) is a small fraction of an active one."""
     net = SpikeCodingNetwork(dataclasses.replace(TABLE5, error_threshold=1e9), DT, seed=2)
-    net.step(np.array([0.3, -0.2, 0.1]))
-    active = net.ops_last_step
+    for _ in range(10):  # at most one spike per neuron per step: u_hat reaches u in a few steps
+        net.step(np.array([0.3, -0.2, 0.1]))
     net.step(None)
     assert net.spikes_last_step == 0 and net.ops_last_step <= 5  # W == 0: only the scalar decays
     net = SpikeCodingNetwork(TABLE5, DT, seed=2)
-    for _ in range(3):
+    for _ in range(30):
         net.step(np.array([1.0, -1.0, 0.5]))
     assert net.weight_updates >= 1 and net.W.any()  # learning happened: the slow drive is live
     active = net.ops_last_step
@@ -160,3 +178,52 @@ def test_rejects_bad_reference() -> None:
         net.step(np.array([0.0, np.nan, 0.0]))
     with pytest.raises(ValueError):
         net.step(np.zeros(2))
+
+
+PREDICT = dataclasses.replace(TABLE5, mode="predict", error_threshold=None)
+
+
+def sensed_signal(k: int) -> np.ndarray:
+    """A velocity-like input current, smooth and bounded."""
+    t = k * DT
+    return np.array([0.6 * np.cos(0.9 * t), -0.3 * np.sin(0.5 * t), 0.2 * np.cos(1.7 * t)])
+
+
+@pytest.mark.parametrize("params", [PREDICT, dataclasses.replace(PREDICT, learn_decay=0.0, learn_gain=1.5)])
+def test_fast_matches_literal_predict(params: SNN) -> None:
+    """predict mode: the fast core against the literal one (full M = D^T A, Omega_s over phi, the trace)."""
+    fast = SpikeCodingNetwork(params, DT, seed=3, n_in=3, u_scale=5.0)
+    slow = LiteralSpikeCodingNetwork(params, DT, seed=3, n_in=3, u_scale=5.0)
+    between = 0
+    for k in range(600):
+        held = 300 <= k < 360  # a link loss: no references, the output held
+        u = signal(k) if (k < 50 or k % 10 == 0) and not held else None
+        x = sensed_signal(k)
+        before = fast.spikes_total
+        np.testing.assert_allclose(fast.step(u, x, not held), slow.step(u, x, not held), rtol=0, atol=1e-9)
+        between += u is None and fast.spikes_total > before
+    assert fast.spikes_total == slow.spikes_total
+    assert fast.weight_updates == slow.weight_updates > 0
+    # the fast core recounts saturation where a spike changed r, the literal one every step
+    assert abs(fast.saturated_steps - slow.saturated_steps) <= 0.02 * fast.dendrite_steps
+    assert between > 0  # the learned drive moved the output between references
+    np.testing.assert_allclose(fast.r, slow.r, atol=1e-9)
+    np.testing.assert_allclose(fast.V, slow.V, atol=1e-9)
+    np.testing.assert_allclose(fast.Omega_s, slow.Omega_s, atol=1e-9)
+
+
+def test_predict_holds_its_output_when_not_driving() -> None:
+    """drive=False (a UAV that heard nothing for longer than its reference gap): the learned
+    dynamics stop moving the output, which holds (up to the rates' leak); the next reference does
+    not learn from the held stretch."""
+    net = SpikeCodingNetwork(PREDICT, DT, seed=4, n_in=3, u_scale=5.0)
+    for k in range(400):
+        net.step(signal(k) if (k < 50 or k % 10 == 0) else None, sensed_signal(k))
+    assert net.W.any()
+    held = net.u_hat.copy()
+    for k in range(400, 600):
+        out = net.step(None, sensed_signal(k), drive=False)
+    assert np.linalg.norm(out - held) <= np.linalg.norm(held) * (1 - net.a ** 200) + 1e-12
+    w, updates = net.W.copy(), net.weight_updates
+    net.step(signal(600), sensed_signal(600))
+    assert net.weight_updates == updates and np.array_equal(net.W, w)
