@@ -37,7 +37,7 @@ Our choices, each documented where it is made:
   r_s)``: the repulsion is monotone in distance, finite, and maximal (kc1/gap_floor^2) for every
   pair at or inside ``r_s + gap_floor``. Coincident UAVs (|p_ij| = 0) are pushed apart along +x.
 
-Performance (issue 7). `control_law` is on the critical path of the sim and of the lockstep
+Performance. `control_law` is on the critical path of the sim and of the lockstep
 fleet, so per-call overhead matters as much as asymptotics:
 
 * Neighbour pairs (`neighbour_pairs`): for n <= ``DENSE_MAX_N`` an exact dense pairwise path (one

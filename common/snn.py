@@ -25,7 +25,7 @@ the slow connections act on the dendrites, on the network's own rates read throu
 bias; ``M = D^T A`` makes the dendrites read the rates through the decoder (M^T r = A^T u_hat),
 so they stay in their working range (|input| <= ~3) however many spikes r has counted (hold's
 M ~ N(0, 1) on the raw counts saturates 95-99 % of dendrite-steps). In the derivative form the
-issue's "position relative to where the last reference found it" and "time since that
+"position relative to where the last reference found it" and "time since that
 reference" enter through their rates of change: v and the bias.
 
 Discretisation (ours; the paper gives none). One call of `step` advances dt:
@@ -161,7 +161,7 @@ def _finite_list(u: np.ndarray | Sequence[float], n_out: int) -> list[float]:
 class SpikeCodingNetwork:
     """Fast exact core of the discretised eq. 1-3 (see the module docstring).
 
-    Arithmetic form (issue 7). Every product with D or W is written elementwise in a fixed order,
+    Arithmetic form. Every product with D or W is written elementwise in a fixed order,
     never through BLAS: ``D^T x = sum_k D[k] x_k`` (k = 0, 1, 2 in turn), ``W psi`` is
     ``(W * psi).sum(axis=1)``, ``|x|^2 = x_0^2 + x_1^2 + x_2^2``, and the fast-weight column of
     a spike, ``Omega_f[:, i] = D^T D_i + mu' e_i``, is applied as ``V -= G[i]; V_i -= mu'`` with

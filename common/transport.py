@@ -219,7 +219,7 @@ def zenoh_client_config(
 ) -> Any:
     """A client-mode `zenoh.Config` connecting to the routers ``connect`` (e.g. ``tcp/127.0.0.1:7447``).
 
-    Security (issue 6, see deploy/README.md): ``config_file`` is a client json5 to start from
+    Security (see deploy/README.md): ``config_file`` is a client json5 to start from
     (deploy/zenoh/*.json5, or one `neurotwin certs` wrote); ``connect`` then replaces its endpoints
     only if not empty. ``user``/``password`` authenticate to a router with usrpwd auth;
     ``tls_root_ca`` verifies a ``tls/...`` router, ``tls_cert``/``tls_key`` are this client's
@@ -288,7 +288,7 @@ def zenoh_router_config(
     """A router-mode `zenoh.Config` listening only on ``listen``, optionally peering with routers
     ``connect`` (multi-host). Multicast scouting is off.
 
-    Security (issue 6, see deploy/README.md): ``config_file`` is a router json5 to start from
+    Security (see deploy/README.md): ``config_file`` is a router json5 to start from
     (deploy/zenoh/router.json5: access control, usrpwd, mutual TLS); ``listen`` then replaces its
     endpoints only if not empty. ``credentials_file`` is the usrpwd dictionary (``user:password``
     lines); ``tls_cert``/``tls_key`` the router's certificate for ``tls/...`` endpoints;

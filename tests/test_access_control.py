@@ -1,4 +1,4 @@
-"""Zenoh access control, user/password auth and mutual TLS (issue 6), against a real router process.
+"""Zenoh access control, user/password auth and mutual TLS, against a real router process.
 
 A kit from `deploy.tools.certs.make_kit` (what `neurotwin certs` writes) in a temporary folder, a router
 ``python -m deploy.launcher.router --config router.json5`` on a free 127.0.0.1 port, and clients in this

@@ -1,4 +1,4 @@
-"""`neurotwin bench`'s fleet rows: issue 3's targets judged from the numbers, and its options'
+"""`neurotwin bench`'s fleet rows: the fleet goals judged from the numbers, and its options'
 checks. Pure: no fleet is run (the numbers are made up here, the judging is what is tested)."""
 
 from __future__ import annotations

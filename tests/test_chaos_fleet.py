@@ -1,6 +1,6 @@
 """Integration: chaos experiments on real fleets (router, cloud, edge processes on loopback).
 
-Short flock6 runs (900 steps, 9 s of flight) of the three faults the issue names -- a partition,
+Short flock6 runs (900 steps, 9 s of flight) of three faults -- a partition,
 a cloud kill and an edge kill, each healed -- through `neurotwin chaos run`, which exits 1 when the
 experiment's hypothesis (separation >= r_s, bounded steady deviation and tracking, recovery time,
 every process alive at the end) does not hold.

@@ -78,14 +78,14 @@ def bench(
                                              "fleets (a few minutes less).")] = False,
     agents_per_process: Annotated[int, typer.Option(
         "--agents-per-process", min=1,
-        help="Edge agents hosted in each fleet edge process (1: one process per UAV, as issue 3's "
-             "targets assume).")] = 1,
+        help="Edge agents hosted in each fleet edge process (1: one process per UAV, as the "
+             "fleet goals assume).")] = 1,
     repeat: Annotated[int, typer.Option(
         "--repeat", min=1,
         help="Runs of each fleet (flock6 and deploy15 take turns); the rows show medians, start-up "
              "and stepping also their range, and the targets are judged on the medians.")] = 3,
 ) -> None:
-    """Measure SNN, cloud, sim and fleet costs and print them against their goals (issues 3, 7)."""
+    """Measure SNN, cloud, sim and fleet costs and print them against their goals."""
     from deploy.tools.bench import main as bench_main
 
     if quick and fleet_only:

@@ -1,4 +1,4 @@
-"""`neurotwin bench`: measured costs of every layer, in one table (issue 7).
+"""`neurotwin bench`: measured costs of every layer, in one table.
 
 Rows (each with its goal or the anchor it is compared with):
 
@@ -11,7 +11,7 @@ Rows (each with its goal or the anchor it is compared with):
 - in-process sim wall time (`deploy.launcher.sim.run_sim`) and simulated seconds per wall second;
 - fleet wall time (`deploy.launcher.fleet.run_fleet`: start-up, stepping, report writing), Zenoh overhead per
   lockstep step (fleet stepping minus sim stepping, per step), RSS of the edge processes; start-up
-  and stepping against issue 3's targets for this 2-vCPU machine (`FLEET_GOALS`, one process per
+  and stepping against the fleet goals for this 2-vCPU machine (`FLEET_GOALS`, one process per
   UAV); ``--agents-per-process K`` hosts K agents in each edge process instead. Each fleet runs
   ``--repeat`` times (default 3; flock6 and deploy15 take turns, so a slow spell of the machine
   falls on both): a row shows the median, the start-up and stepping rows also the range, and the
@@ -259,7 +259,7 @@ def _edge_memory_kb() -> tuple[list[int], list[int]]:
     return rss, pss
 
 
-# issue 3's targets, set on a 2-vCPU machine for one edge process per UAV: seconds
+# the fleet goals, set on a 2-vCPU machine for one edge process per UAV: seconds
 FLEET_GOALS: dict[str, dict[str, float]] = {
     "flock6": {"startup_s": 2.0, "stepping_s": 4.0},
     "deploy15": {"startup_s": 2.0, "stepping_s": 2.0},
@@ -465,7 +465,7 @@ def fleet_rows(name: str, fleet: dict[str, float], sim: dict[str, float], steps:
             return Row("fleet", f"{name} {what}{hosting}", fleet[key], "s")
         if agents_per_process != 1:
             return Row("fleet", f"{name} {what}{hosting}", fleet[key], "s", f"(<= {goal:g} at 1 a process)")
-        return Row("fleet", f"{name} {what}", fleet[key], "s", f"<= {goal:g} (issue 3)", fleet[key] <= goal)
+        return Row("fleet", f"{name} {what}", fleet[key], "s", f"<= {goal:g}", fleet[key] <= goal)
 
     return [
         Row("fleet", f"{name} wall (start-up + stepping + report)", fleet["wall_s"], "s"),

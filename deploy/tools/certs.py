@@ -1,4 +1,4 @@
-"""`neurotwin certs OUT_DIR`: the security kit of a multi-host fleet (issue 6).
+"""`neurotwin certs OUT_DIR`: the security kit of a multi-host fleet.
 
 One command writes everything the hosts need (deploy/README.md says which file goes where):
 
