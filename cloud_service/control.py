@@ -342,7 +342,9 @@ def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, d: np.ndarray,
         rows = np.flatnonzero(ok == k_ob)
         ob = obstacles[int(k_ob)]
         lo, hi = ob.bounds(-math.inf, math.inf)
-        extent = float(np.max(np.minimum(hi - lo, 1e6)))
+        # the waypoint moves horizontally, so the horizontal extent bounds the search (a pillar's
+        # vertical one is unbounded: 1e6 m made 4e7 candidates per detecting UAV and step)
+        extent = float(np.max(hi[:2] - lo[:2]))
         k_max = int(math.ceil(2.0 * (extent + control.r_d) / step)) + 1
         kk = np.arange(1, k_max + 1, dtype=np.float64)
         cand = p[ui[rows]][:, None, :] + kk[None, :, None] * disp_dir[rows][:, None, :]  # (m, K, 3)
@@ -373,8 +375,8 @@ def obstacle_waypoints(
     obstacle's side (Table 2's "increase/reduce p_y": along the horizontal part of the surface
     normal; a UAV exactly in line, or above a box, goes to its right, the ELSE branch), z kept,
     until the waypoint no longer detects the obstacle (same velocity, range and FOV test). All
-    iterations are evaluated at once, bounded by ``ceil(2 (extent + r_d) / step) + 1`` steps
-    (enough to leave the detection range). A UAV that detects several obstacles adds up the
+    iterations are evaluated at once, bounded by ``ceil(2 (extent + r_d) / step) + 1`` steps, extent
+    the obstacle's horizontal size (enough to leave the detection range). A UAV that detects several obstacles adds up the
     displacements (Table 2 applies them one after another). Detected UAVs get the waypoint as
     target; the others keep ``targets``.
     """
