@@ -376,9 +376,9 @@ def obstacle_waypoints(
     normal; a UAV exactly in line, or above a box, goes to its right, the ELSE branch), z kept,
     until the waypoint no longer detects the obstacle (same velocity, range and FOV test). All
     iterations are evaluated at once, bounded by ``ceil(2 (extent + r_d) / step) + 1`` steps, extent
-    the obstacle's horizontal size (enough to leave the detection range). A UAV that detects several obstacles adds up the
-    displacements (Table 2 applies them one after another). Detected UAVs get the waypoint as
-    target; the others keep ``targets``.
+    the obstacle's horizontal size (enough to leave the detection range). A UAV that detects
+    several obstacles adds up the displacements (Table 2 applies them one after another). Detected
+    UAVs get the waypoint as target; the others keep ``targets``.
     """
     p, v, targets = _as_array(p), _as_array(v), _as_array(targets)
     n = p.shape[0]

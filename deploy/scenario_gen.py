@@ -22,8 +22,9 @@ and 5):
 - mission: ``deploy`` (hover in the CVT) or ``flock`` (the CVT region moves at 0.1-0.8 m/s,
   below v_max / 2, along the room's length, from 30-60 % of the run);
 - fleet: 2-40 UAVs (log-uniform in the profile's range); the CVT region Q (a plane, or a box one
-  time in four) sized for a nominal cell spacing in [1.2 r_s, 1.5 r_d] (sometimes beyond r_d,
-  where eq. 9 leaves the formation alone, sometimes inside it);
+  time in four) sized for a nominal cell spacing in [1.4 r_d, 2 r_d] (half the draws: a CVT's
+  closest pair is ~0.7 of that, so eq. 9 mostly leaves the formation alone) or in [1.2 r_s, r_d]
+  (the formation is pushed apart);
 - room: floor at z = 0 (one in five at a height in [-2, 2]), walls r_o + [0.2, 2] m beyond the
   region's sweep (r_o = `common.scenario.surface_range`, so no face's spring-damper acts on a
   target), a ceiling r_o + [0.2, 2.5] m above the region seven times in ten (else none), the
@@ -39,10 +40,12 @@ and 5):
 
 Profiles (`PROFILES`) set the fleet sizes and how long a run is: ``quick`` (2-8 UAVs, 1.5-2.5 s),
 ``crowd`` (9-40 UAVs, 1-1.5 s), ``settle`` (2-6 UAVs deploying, long enough to arrive) and
-``bench`` (2-40 UAVs; a deployment long enough to arrive, up to 25 s; a flock 6-15 s). A run is
+``bench`` (2-40 UAVs; a deployment long enough to arrive, up to 20 s; a flock 5-12 s). A run is
 long enough to arrive (`Generated.arrives`) when its duration covers `arrival_time_s`: the time the
 formation law alone (eq. 7 inside the envelope) takes to bring every UAV within 0.05 m of its
-assigned CVT target, plus 2 s per extra take-off wave and a margin.
+assigned CVT target, plus 2 s per extra take-off wave and 2 s; such a run lasts
+``ARRIVAL_MARGIN`` times that (neighbours met on the way slow a UAV down), rounded up to whole
+seconds, up to the profile's ``max_duration_s``.
 
 A draw the scenario checks refuse (a rare corner: pads that do not fit the room) is drawn again
 from the next attempt's generator; `generate` raises `ScenarioError` only if
@@ -68,6 +71,7 @@ PAD_CLEARANCE_M = 0.2  # an obstacle's surface keeps at least this far from ever
 MIN_FREE_FRACTION = 0.6  # the obstacles leave at least this much of Q at r_o from every surface
 ARRIVAL_TOLERANCE_M = 0.05  # `arrival_time_s`: within this of the target on every axis
 TAKEOFF_WAVE_S = 2.0  # `arrival_time_s`: allowance per extra take-off wave (cloud_service/takeoff.py)
+ARRIVAL_MARGIN = 1.3  # a run that must arrive lasts this many times its arrival estimate
 ATTEMPTS = 20
 NO_CEILING_TOP_M = 3.0  # without a ceiling, floating obstacles and airborne pads stay this far above Q
 
@@ -89,7 +93,7 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
     Profile("quick", 2, 8, (1.5, 2.5)),
     Profile("crowd", 9, 40, (1.0, 1.5)),
     Profile("settle", 2, 6, (1.0, 1.0), mission="deploy", arrive=True),
-    Profile("bench", 2, 40, (6.0, 15.0), arrive=True),
+    Profile("bench", 2, 40, (5.0, 12.0), arrive=True, max_duration_s=20.0),
 )}
 
 
@@ -185,18 +189,18 @@ def arrival_time_s(pads: np.ndarray, targets: np.ndarray, kp: np.ndarray, kv: np
 
 
 def _gains(rng: np.random.Generator) -> dict[str, Any]:
-    r_s = rng.uniform(0.5, 1.0)
-    r_d = rng.uniform(max(1.5, 2.0 * r_s), 3.0)
+    r_s = round(rng.uniform(0.5, 1.0), 3)
+    r_d = round(rng.uniform(max(1.5, 2.0 * r_s), 3.0), 3)
     if rng.random() < 0.5:
         u_max, v_max = 5.0, 2.0
     else:
-        u_max, v_max = rng.uniform(3.0, 10.0), rng.uniform(1.0, 3.0)
+        u_max, v_max = round(rng.uniform(3.0, 10.0), 3), rng.uniform(1.0, 3.0)
     v_max = min(v_max, math.sqrt(u_max * (r_d - r_s)))  # v^2 / (2 u_max) <= (r_d - r_s) / 2
     return {
-        "r_d": round(r_d, 3), "r_s": round(r_s, 3), "kp": [1.0, 1.0, 1.0],
+        "r_d": r_d, "r_s": r_s, "kp": [1.0, 1.0, 1.0],
         "kv": [round(rng.uniform(2.0, 3.5), 3) for _ in range(3)], "kc1": round(rng.uniform(3.0, 10.0), 3),
-        "kc2": 1.0, "fov_deg": 60.0, "obstacle_step_m": 0.05, "u_max": round(u_max, 3),
-        "v_max": round(math.floor(v_max * 1000) / 1000, 3),
+        "kc2": 1.0, "fov_deg": 60.0, "obstacle_step_m": 0.05, "u_max": u_max,
+        "v_max": math.floor(v_max * 1000) / 1000,
         "collision_profile": "literal" if rng.random() < 0.2 else "shifted", "obstacle_repulsion": True,
     }
 
@@ -251,7 +255,7 @@ def _draw(seed: int, attempt: int, profile: Profile) -> tuple[dict[str, Any], di
     duration = rng.uniform(*profile.duration_s)
 
     # the CVT region Q, in its own frame (x from 0), and the flock's motion
-    cell = rng.uniform(1.2 * r_s, 1.5 * r_d)
+    cell = rng.uniform(1.4 * r_d, 2.0 * r_d) if rng.random() < 0.5 else rng.uniform(1.2 * r_s, r_d)
     box_region = rng.random() < 0.25
     height = rng.uniform(0.5, 2.5) if box_region else 0.0
     layers = max(1.0, height / cell)
@@ -392,7 +396,7 @@ def generate(seed: int, profile: str = "bench") -> Generated:
         arrival = None
         if prof.arrive and draws["mission"] == "deploy":
             arrival = _arrival(scenario)
-            duration = min(prof.max_duration_s, math.ceil(arrival * 1.2))
+            duration = min(prof.max_duration_s, math.ceil(ARRIVAL_MARGIN * arrival))
             scenario = from_dict({**to_dict(scenario), "duration_s": float(duration)}, source=scenario.name)
         return Generated(seed=seed, profile=profile, scenario=scenario, arrival_s=arrival, **draws)
     raise ScenarioError(f"generator: seed {seed} ({profile}): no valid draw in {ATTEMPTS} attempts ({last})")
