@@ -341,10 +341,8 @@ def _waypoints(p: np.ndarray, v: np.ndarray, targets: np.ndarray, d: np.ndarray,
     for k_ob in np.unique(ok):
         rows = np.flatnonzero(ok == k_ob)
         ob = obstacles[int(k_ob)]
-        lo, hi = ob.bounds(-math.inf, math.inf)
-        # the waypoint moves horizontally, so the horizontal extent bounds the search (a pillar's
-        # vertical one is unbounded: 1e6 m made 4e7 candidates per detecting UAV and step)
-        extent = float(np.max(hi[:2] - lo[:2]))
+        lo, hi = ob.bounds()
+        extent = float(np.max(hi[:2] - lo[:2]))  # the search moves horizontally (s - f has no z)
         k_max = int(math.ceil(2.0 * (extent + control.r_d) / step)) + 1
         kk = np.arange(1, k_max + 1, dtype=np.float64)
         cand = p[ui[rows]][:, None, :] + kk[None, :, None] * disp_dir[rows][:, None, :]  # (m, K, 3)
@@ -375,10 +373,10 @@ def obstacle_waypoints(
     obstacle's side (Table 2's "increase/reduce p_y": along the horizontal part of the surface
     normal; a UAV exactly in line, or above a box, goes to its right, the ELSE branch), z kept,
     until the waypoint no longer detects the obstacle (same velocity, range and FOV test). All
-    iterations are evaluated at once, bounded by ``ceil(2 (extent + r_d) / step) + 1`` steps, extent
-    the obstacle's horizontal size (enough to leave the detection range). A UAV that detects
-    several obstacles adds up the displacements (Table 2 applies them one after another). Detected
-    UAVs get the waypoint as target; the others keep ``targets``.
+    iterations are evaluated at once, bounded by ``ceil(2 (extent + r_d) / step) + 1`` steps
+    (enough to leave the detection range). A UAV that detects several obstacles adds up the
+    displacements (Table 2 applies them one after another). Detected UAVs get the waypoint as
+    target; the others keep ``targets``.
     """
     p, v, targets = _as_array(p), _as_array(v), _as_array(targets)
     n = p.shape[0]
@@ -448,25 +446,30 @@ def saturate(u: np.ndarray, u_max: float) -> np.ndarray:
 
 
 def saturate_with_priority(u_safe: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
-    """|u_i| <= u_max with the safety terms first: u = sat(u_safe) + alpha u_form, alpha in [0, 1]
-    the largest with |u| <= u_max (the formation gets what the safety terms leave of the budget).
+    """|u_i| <= u_max with the safety terms first (no-op when u_max <= 0).
 
-    alpha solves |s + alpha f|^2 = u_max^2: alpha = (-s.f + sqrt((s.f)^2 - |f|^2 (|s|^2 - u_max^2))) / |f|^2.
+    Where eq. 10's sum u_safe + u_form fits in u_max it is flown as is. Elsewhere the safety term
+    is saturated first, s = sat(u_safe), the formation loses the part that pulls against s
+    (f' = u_form - min(u_form . s^, 0) s^: a formation pull cannot cancel or flip a safety term at
+    the limit) and gets what is left of the budget: u = s + alpha f', alpha in [0, 1] the largest
+    with |u| <= u_max, alpha = (-s.f' + sqrt((s.f')^2 - |f'|^2 (|s|^2 - u_max^2))) / |f'|^2.
     """
-    s = saturate(u_safe, u_max)
-    f = _as_array(u_form)
-    total = s + f
+    safe, f = _as_array(u_safe), _as_array(u_form)
+    total = safe + f
     if u_max <= 0:
         return total
     over = _sqnorm(total) > u_max * u_max
     if not _ANY(over, axis=None):
         return total
-    so, fo = s[over], f[over]
+    so = saturate(safe[over], u_max)
+    fo = f[over]
+    s2 = _sqnorm(so)
+    against = np.minimum(_dot_rows(so, fo), 0.0)
+    fo = fo - (against / np.maximum(s2, _EPS))[:, None] * so
     a = _sqnorm(fo)
-    b = _dot_rows(so, fo)
-    c = _sqnorm(so) - u_max * u_max  # <= 0: s is saturated
-    disc = np.maximum(b * b - a * c, 0.0)
-    alpha = np.clip((-b + np.sqrt(disc)) / np.maximum(a, _EPS), 0.0, 1.0)
+    b = _dot_rows(so, fo)  # >= 0
+    c = s2 - u_max * u_max  # <= 0: s is saturated
+    alpha = np.clip((-b + np.sqrt(np.maximum(b * b - a * c, 0.0))) / np.maximum(a, _EPS), 0.0, 1.0)
     out = total.copy()
     out[over] = so + alpha[:, None] * fo
     return saturate(out, u_max)  # rounding: never a hair above u_max
@@ -572,14 +575,15 @@ def control_terms(
     control: Control,
     obstacles: Sequence[Obstacle] = (),
     room: Room | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(u_form, u_safe), both (n, 3): eq. 7 toward the targets (Table 2's waypoints replacing the
-    targets of UAVs that detect an obstacle) and the safety terms: eq. 8-9 between UAVs, our
-    eq. 8-9 against obstacle surfaces (``control.obstacle_repulsion``) and against the room's
-    faces (``room``; the geofence)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u_form, u_pairs, u_surfaces), each (n, 3): eq. 7 toward the targets (Table 2's waypoints
+    replacing the targets of UAVs that detect an obstacle), eq. 8-9 between UAVs, and our eq. 8-9
+    against obstacle surfaces (``control.obstacle_repulsion``) and the room's faces (``room``; the
+    geofence)."""
     p, v = _as_array(p), _as_array(v)
     use_targets = _as_array(targets)
-    u_safe = _pair_terms(p, v, control)
+    u_pairs = _pair_terms(p, v, control)
+    u_surf = np.zeros_like(u_pairs)
     if obstacles:
         d, normal = geometry.obstacle_surface(p, obstacles)
         # detection needs d < r_d and the safety term d < r_o < r_d: when no UAV is that close to
@@ -587,10 +591,22 @@ def control_terms(
         if _ANY(d < control.r_d, axis=None):
             use_targets, _ = _waypoints(p, v, use_targets, d, normal, obstacles, control)
             if control.obstacle_repulsion:
-                u_safe = u_safe + _surface_push(v, d, normal, control)
+                u_surf = _surface_push(v, d, normal, control)
     if room is not None:
-        u_safe = u_safe + wall_repulsion(p, v, room, control)
-    return formation_control(p, v, use_targets, v_ref, control.kp, control.kv), u_safe
+        u_surf = u_surf + wall_repulsion(p, v, room, control)
+    return formation_control(p, v, use_targets, v_ref, control.kp, control.kv), u_pairs, u_surf
+
+
+def prioritised(u_pairs: np.ndarray, u_surf: np.ndarray, u_form: np.ndarray, u_max: float) -> np.ndarray:
+    """The three terms inside u_max, in order of priority: eq. 8-9 between UAVs first (their
+    spring's zero gap, r_s, is the violation; a surface's is r_s short of it), then the surfaces,
+    then the formation (nested `saturate_with_priority`; plain eq. 10 wherever the sum fits)."""
+    if u_max <= 0:
+        return u_pairs + u_surf + u_form
+    total = u_pairs + u_surf + u_form
+    if not _ANY(_sqnorm(total) > u_max * u_max, axis=None):
+        return total
+    return saturate_with_priority(u_pairs, saturate_with_priority(u_surf, u_form, u_max), u_max)
 
 
 def control_law(
@@ -603,13 +619,13 @@ def control_law(
     room: Room | None = None,
 ) -> np.ndarray:
     """Eq. 10 inside the envelope: u = u_f + u_c (+ our obstacle and wall terms), (n, 3), with
-    |u_i| <= ``control.u_max`` and the safety terms first (`saturate_with_priority`).
+    |u_i| <= ``control.u_max`` and the safety terms first (`prioritised`).
 
     ``targets`` are the formation targets c_v (eq. 7), ``v_ref`` the flock velocity ((3,) or
     (n, 3)). Detected obstacles replace targets by avoidance waypoints (Table 2).
     """
-    u_form, u_safe = control_terms(p, v, targets, v_ref, control, obstacles, room)
-    return saturate_with_priority(u_safe, u_form, control.u_max)
+    u_form, u_pairs, u_surf = control_terms(p, v, targets, v_ref, control, obstacles, room)
+    return prioritised(u_pairs, u_surf, u_form, control.u_max)
 
 
 def min_pair_distance(p: np.ndarray) -> float:
