@@ -1,6 +1,6 @@
-"""Every invariant on many generated scenarios (deploy/scenario_gen.py, deploy/invariants.py).
+"""Every invariant on many generated scenarios (deploy/tools/scenario_gen.py, deploy/tools/invariants.py).
 
-Each seed's scenario is flown in-process (`deploy.sim.run_sim`: the real cloud core, edge cores
+Each seed's scenario is flown in-process (`deploy.launcher.sim.run_sim`: the real cloud core, edge cores
 and SNNs) and measured; the table gives, per invariant, in how many runs it applied, how many
 failed, and the worst case over all runs with its seed and where it happened.
 
@@ -25,8 +25,8 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.records import json_safe  # noqa: E402
-from deploy.invariants import GROUPS, INVARIANTS, UNITS, Measure, run_generated  # noqa: E402
-from deploy.scenario_gen import PROFILES, generate  # noqa: E402
+from deploy.tools.invariants import GROUPS, INVARIANTS, UNITS, Measure, run_generated  # noqa: E402
+from deploy.tools.scenario_gen import PROFILES, generate  # noqa: E402
 
 JUDGED = GROUPS["safety"] + GROUPS["envelope"] + GROUPS["formation"]
 

@@ -1,5 +1,5 @@
-"""Rooms nobody tuned for: generated scenarios (deploy/scenario_gen.py) flown in-process with the
-real cloud core, edge cores and SNNs (deploy/sim.py), checked against deploy/invariants.py.
+"""Rooms nobody tuned for: generated scenarios (deploy/tools/scenario_gen.py) flown in-process with the
+real cloud core, edge cores and SNNs (deploy/launcher/sim.py), checked against deploy/tools/invariants.py.
 
 `CASES`: 200 seeds -- 140 ``quick`` (2-8 UAVs, 1.5-2.5 s), 40 ``crowd`` (9-40 UAVs, 1-1.5 s),
 20 ``settle`` (2-6 UAVs deploying long enough to arrive, so the formation invariant applies).
@@ -27,8 +27,8 @@ import pytest
 
 from common import geometry
 from common.scenario import dumps, loads, surface_range
-from deploy.invariants import GROUPS, Measure, failures, run_generated
-from deploy.scenario_gen import PAD_CLEARANCE_M, PROFILES, generate
+from deploy.tools.invariants import GROUPS, Measure, failures, run_generated
+from deploy.tools.scenario_gen import PAD_CLEARANCE_M, PROFILES, generate
 
 #: Flip to True once the SNN's decoder scale follows from u_max (utilization <= 3 %, tracking <= 1.5x).
 ENFORCE_SNN_BUDGET = False

@@ -1,4 +1,4 @@
-"""deploy.invariants on hand-made flight records: each invariant fails exactly when it is broken,
+"""deploy.tools.invariants on hand-made flight records: each invariant fails exactly when it is broken,
 with its worst value and where."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pytest
 
 from common.records import FlightRecord
 from common.scenario import from_dict
-from deploy.invariants import INVARIANTS, cell_spacing, failures, measure
-from deploy.sim import LinkCounters
+from deploy.launcher.sim import LinkCounters
+from deploy.tools.invariants import INVARIANTS, cell_spacing, failures, measure
 
 R_S, R_D, U_MAX, V_MAX = 0.5, 1.5, 5.0, 2.0
 STEPS, DT = 300, 0.01
@@ -89,7 +89,17 @@ def test_entering_a_surface_fails_with_its_depth(index, point, name, depth) -> N
     run = clean_run(sc)
     run.record.edge_p[150, index] = point
     f = measure(sc, run)[name]
-    assert not f.ok and f.value == pytest.approx(depth) and f"UAV {index + 1}" in f.where and "step 150" in f.where
+    assert not f.ok and f.value == pytest.approx(depth) and f"UAV {index + 1}" in f.where
+    assert "step 150" in f.where or "1.50 s" in f.where
+
+
+def test_a_touch_down_after_lift_off_is_a_floor_failure() -> None:
+    """The plant stops a UAV on the floor, so touching it in flight is the crash (common.safety)."""
+    sc = scenario()
+    run = clean_run(sc)
+    run.record.edge_p[200:, 0, 2] = 0.0  # flying at 2 m, then on the floor: never below it
+    f = measure(sc, run)["floor_ceiling"]
+    assert not f.ok and f.value == 0.0 and f.violations == 1 and "UAV 1 floor at 2.00 s" in f.where
 
 
 def test_envelope_limits_on_cloud_u_flown_u_and_speeds() -> None:

@@ -8,9 +8,9 @@ invariant's unit: > 0 is a failure) and where it happened (UAV, step, pair, surf
 | invariant | worst value | limit |
 | --- | --- | --- |
 | ``separation`` | min pair distance after take-off (`common.safety`) | >= r_s |
-| ``obstacle`` | min signed distance to an obstacle surface | >= 0 |
-| ``wall`` | min signed distance to a wall | >= 0 |
-| ``floor_ceiling`` | min signed distance to the floor or the ceiling | >= 0 |
+| ``obstacle`` | min signed distance to an obstacle surface | >= 0, no obstacle event |
+| ``wall`` | min signed distance to a wall | >= 0, no wall event |
+| ``floor_ceiling`` | min distance to the floor (from lift-off) or the ceiling | no floor/ceiling event |
 | ``cloud_u`` | max \\|u\\| of the cloud's law (every step, every UAV) | <= u_max |
 | ``edge_u`` | max \\|dv/dt\\| the edge flew (from its velocity steps) | <= u_max |
 | ``edge_v`` | max \\|v\\| of the edge | <= v_max |
@@ -19,6 +19,10 @@ invariant's unit: > 0 is a failure) and where it happened (UAV, step, pair, surf
 | ``tracking_rmse`` | max RMSE of \\|u - u_hat\\| after 1 s / the hold coder's | <= 1.5 |
 | ``tracking_max`` | max of \\|u - u_hat\\| after 1 s / the hold coder's | <= 1.5 |
 | ``formation`` | the report's formation error at the end (mean \\|p - c\\|) | <= 0.1 m |
+
+The surface rows fail exactly when the run report (`common.safety`) lists an event of theirs,
+so they say what a run's safety exit says (a UAV back on the floor after lift-off is a floor
+event at distance 0).
 
 ``formation`` applies only to a deployment that ran long enough to arrive (``arrives``, from the
 scenario generator) and whose targets (the CVT cells' generators) are all at least r_d apart, so
@@ -70,10 +74,11 @@ class Measure:
     excess: float
     where: str = ""
     applies: bool = True
+    violations: int = 0  # safety events the run report lists for it (a touch-down after lift-off is one)
 
     @property
     def ok(self) -> bool:
-        return not self.applies or self.excess <= REL_TOL * max(1.0, abs(self.limit))
+        return not self.applies or (self.excess <= REL_TOL * max(1.0, abs(self.limit)) and not self.violations)
 
     def line(self) -> str:
         unit = UNITS.get(self.name, "")
@@ -84,8 +89,9 @@ def _at_most(name: str, value: float, limit: float, where: str, applies: bool = 
     return Measure(name, float(value), float(limit), float(value - limit), where, applies)
 
 
-def _at_least(name: str, value: float, limit: float, where: str, applies: bool = True) -> Measure:
-    return Measure(name, float(value), float(limit), float(limit - value), where, applies)
+def _at_least(name: str, value: float, limit: float, where: str, applies: bool = True, violations: int = 0
+              ) -> Measure:
+    return Measure(name, float(value), float(limit), float(limit - value), where, applies, violations)
 
 
 def _argmax(x: np.ndarray) -> tuple[float, tuple[int, ...]]:
@@ -101,25 +107,44 @@ def _norms(a: np.ndarray) -> np.ndarray:
     return np.linalg.norm(a, axis=-1)
 
 
-def _surfaces(scenario: Scenario, p: np.ndarray) -> list[Measure]:
-    """Obstacle, wall and floor/ceiling clearances of the edge positions ``p`` (T, n, 3)."""
+def _surfaces(scenario: Scenario, p: np.ndarray, fleet: dict[str, Any]) -> list[Measure]:
+    """Obstacle, wall and floor/ceiling clearances of the edge positions ``p`` (T, n, 3), judged by
+    the run report's safety events (`common.safety`: inside an obstacle, beyond a wall or the
+    ceiling, below the floor or back on it after lift-off): the value is the smallest clearance
+    (the floor's counted from lift-off, as the report does), ``violations`` the events."""
     T, n, _ = p.shape
     flat = p.reshape(-1, 3)
     ok = np.all(np.isfinite(flat), axis=1)
     faces = np.full((T * n, 6), np.inf)
     faces[ok] = geometry.face_distances(flat[ok], scenario.room)
     faces = faces.reshape(T, n, 6)
-    out = []
-    for name, cols in (("wall", [0, 1, 2, 3]), ("floor_ceiling", [4, 5])):
-        d = faces[:, :, cols]
-        low, (k, i, f) = _argmax(-d)
-        out.append(_at_least(name, -low, 0.0, f"UAV {i + 1}, {geometry.FACE_NAMES[cols[f]]}, step {k}"))
+    events = fleet["violations"]
+
+    def count(*kinds: str) -> tuple[int, str]:
+        hits = [e for e in events if e["kind"] in kinds]
+        first = (f"; first: UAV {hits[0]['uav']} {hits[0].get('face', hits[0]['kind'])} at {hits[0]['t_s']:.2f} s"
+                 if hits else "")
+        return len(hits), first
+
+    def clearance(key: str) -> float:
+        x = fleet.get(key)
+        return math.inf if x is None else float(x)
+
+    low, (k, i, f) = _argmax(-faces[:, :, :4])
+    hits, first = count("wall")
+    out = [_at_least("wall", -low, 0.0, f"UAV {i + 1}, {geometry.FACE_NAMES[f]}, step {k}{first}", violations=hits)]
+    floor, ceiling = clearance("min_floor_clearance_m"), clearance("min_ceiling_clearance_m")
+    hits, first = count("floor", "ceiling")
+    which = "floor (from lift-off)" if floor <= ceiling else "ceiling"
+    out.append(_at_least("floor_ceiling", min(floor, ceiling), 0.0, f"{which}{first}", violations=hits))
     if scenario.obstacles:
         obs = np.full((T * n, len(scenario.obstacles)), np.inf)
         obs[ok] = geometry.obstacle_distances(flat[ok], scenario.obstacles)
         low, (k, i, j) = _argmax(-obs.reshape(T, n, -1))
+        hits, first = count("obstacle")
         ob = scenario.obstacles[j]
-        out.append(_at_least("obstacle", -low, 0.0, f"UAV {i + 1}, obstacle {j} ({ob.shape}), step {k}"))
+        out.append(_at_least("obstacle", -low, 0.0, f"UAV {i + 1}, obstacle {j} ({ob.shape}), step {k}{first}",
+                             violations=hits))
     else:
         out.append(Measure("obstacle", math.inf, 0.0, -math.inf, "no obstacles", applies=False))
     return out
@@ -183,7 +208,7 @@ def _formation(scenario: Scenario, record: Any, report: dict[str, Any], arrives:
 
 def run_report(scenario: Scenario, result: Any) -> dict[str, Any]:
     """The run report (`common.records.build_report`) of an in-process sim's ``result``."""
-    from deploy.sim import baseline_sizes
+    from deploy.launcher.sim import baseline_sizes
 
     ref_b, state_b = baseline_sizes(scenario)
     c = result.counters
@@ -196,7 +221,7 @@ def run_report(scenario: Scenario, result: Any) -> dict[str, Any]:
 
 def measure(scenario: Scenario, result: Any, *, arrives: bool = False,
             report: dict[str, Any] | None = None) -> dict[str, Measure]:
-    """Every invariant of `INVARIANTS` on one run. ``result``: a `deploy.sim.SimResult` (its
+    """Every invariant of `INVARIANTS` on one run. ``result``: a `deploy.launcher.sim.SimResult` (its
     ``record``, counters and SNN totals); ``report``: its run report if already built."""
     record = result.record
     report = report or run_report(scenario, result)
@@ -208,7 +233,7 @@ def measure(scenario: Scenario, result: Any, *, arrives: bool = False,
              f"take-off ended {fleet['takeoff_end_s']} s" if fleet["takeoff_end_s"] is not None
              else "take-off never ended")
     out = [_at_least("separation", sep, scenario.control.r_s, where, applies=fleet["takeoff_end_s"] is not None)]
-    out += _surfaces(scenario, record.edge_p)
+    out += _surfaces(scenario, record.edge_p, fleet)
     out += _envelope(scenario, record)
     out += _snn(report, record.steps, record.dt)
     out.append(_formation(scenario, record, report, arrives))
@@ -221,8 +246,8 @@ def failures(measures: dict[str, Measure], names: tuple[str, ...] = INVARIANTS) 
 
 
 def run_generated(generated: Any) -> dict[str, Measure]:
-    """Fly a `deploy.scenario_gen.Generated` scenario in-process (`deploy.sim.run_sim`: the real
+    """Fly a `deploy.tools.scenario_gen.Generated` scenario in-process (`deploy.launcher.sim.run_sim`: the real
     cloud core, edge cores and SNNs, through the wire encoding) and measure it."""
-    from deploy.sim import run_sim
+    from deploy.launcher.sim import run_sim
 
     return measure(generated.scenario, run_sim(generated.scenario, sign=False), arrives=generated.arrives)
