@@ -43,8 +43,8 @@ def one(args: tuple[int, str]) -> dict[str, Any]:
 
 def table(results: list[dict[str, Any]]) -> list[str]:
     """The markdown table: per invariant, applied runs, failures, worst value and its seed."""
-    lines = ["| invariant | limit | applied | failed | worst | seed | where |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| invariant | applied | failed | worst (its limit) | seed | where |",
+             "| --- | --- | --- | --- | --- | --- |"]
     for name in INVARIANTS:
         rows = [(r["seed"], Measure(**r["measures"][name])) for r in results]
         applied = [(s, m) for s, m in rows if m.applies]
@@ -52,11 +52,11 @@ def table(results: list[dict[str, Any]]) -> list[str]:
         if applied:
             seed, worst = max(applied, key=lambda x: (x[1].excess, -x[0]))
             unit = UNITS[name]
-            value, limit = f"{worst.value:.4g} {unit}".strip(), f"{worst.limit:.4g} {unit}".strip()
-            lines.append(f"| {name} | {limit} (worst run) | {len(applied)} | {len(failed)} | {value} | {seed} | "
-                         f"{worst.where} |")
+            sign = ">=" if name in GROUPS["safety"] else "<="
+            value = f"{worst.value:.4g} {unit} ({sign} {worst.limit:.4g})".replace("  ", " ")
+            lines.append(f"| {name} | {len(applied)} | {len(failed)} | {value} | {seed} | {worst.where} |")
         else:
-            lines.append(f"| {name} | - | 0 | 0 | - | - | - |")
+            lines.append(f"| {name} | 0 | 0 | - | - | - |")
     return lines
 
 
@@ -82,11 +82,19 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     work = [(s, a.profile) for s in seeds]
     results: list[dict[str, Any]] = []
+
+    def progress(r: dict[str, Any]) -> None:
+        results.append(r)
+        if len(results) % max(1, len(work) // 20) == 0 or len(results) == len(work):
+            print(f"  {len(results)}/{len(work)} runs, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+
     if a.jobs == 1:
-        results = [one(w) for w in work]
+        for w in work:
+            progress(one(w))
     else:
         with ProcessPoolExecutor(a.jobs) as pool:
-            results = list(pool.map(one, work, chunksize=1))
+            for r in pool.map(one, work, chunksize=1):
+                progress(r)
     wall = time.perf_counter() - t0
     bad_runs = 0
     for r in results:
