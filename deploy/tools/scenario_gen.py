@@ -283,7 +283,7 @@ def _draw(seed: int, attempt: int, profile: Profile) -> tuple[dict[str, Any], di
     on_floor = rng.random() < 0.8
 
     # the layout along x: Q's sweep, and the pads under it or at one end
-    q_lo = np.array([0.0, 0.0]) + np.minimum(sweep, 0.0) * -1.0  # Q starts where its sweep stays >= 0
+    q_lo = 0.0 - np.minimum(sweep, 0.0)  # Q starts where its sweep stays at x, y >= 0
     sweep_lo, sweep_hi = q_lo + np.minimum(sweep, 0.0), q_lo + np.array([qx, qy]) + np.maximum(sweep, 0.0)
     below = rng.random() < 0.5
     if below:
