@@ -150,9 +150,33 @@ class Lloyd:
     beta2: float = 0.99
 
 
+#: The time in which the network can swing its output across the whole envelope (0 to u_max): the
+#: paper's reference period (every 5th step of 0.01 s), so the SNN can follow any change the
+#: envelope allows between two references of the paper's schedule.
+SLEW_TIME_S = 0.05
+#: How many times the law's jerk bound one step of the network can follow (chosen once: at the
+#: paper's deploy15 gains it asks the same as the swing in SLEW_TIME_S).
+JERK_MARGIN = 5.0
+#: predict mode: the fraction of a reference's prediction error one eq.-3 update removes (normalised
+#: LMS), and the fraction of the slow weights an update forgets (so what a jump of the law taught
+#: fades within a few references). Chosen once on deploy15, flock6 and swarm100 (README), not per scenario.
+LEARN_GAIN = 0.5
+LEARN_DECAY = 0.3
+SNN_MODES = ("predict", "hold")
+DEFAULT_SNN_MODE = "predict"
+
+
 @dataclass(frozen=True)
 class SNN:
-    """Spike-coding network parameters (eq. 1-3, Tables 3 and 5) and our discretisation choices."""
+    """Spike-coding network parameters (eq. 1-3, Tables 3 and 5) and our discretisation choices.
+
+    ``decoder_scale`` and ``error_threshold`` left out of a scenario file follow from the envelope
+    and the network size (`derived_decoder_scale`, `derived_error_threshold`); a file may set them.
+    ``mode``: ``"predict"`` -- the slow connections take the network's own decoded rates and what
+    the edge senses (its velocity) as input currents and eq. 3 learns how u evolves between
+    references; ``"hold"`` -- the slow connections take only the dendrites of the raw rates (the
+    earlier network: between references it holds its output). See common/snn.py.
+    """
 
     neurons: int
     dendrites: int
@@ -161,17 +185,52 @@ class SNN:
     nu: float
     k: float
     eta: float
-    decoder_scale: float = 0.01  # std of D's entries (the paper's N(0,1) scaled, see edge_agent/snn.py)
-    error_threshold: float = 0.05  # |e| above which eq. 3 updates the slow weights
-    dendrite_scale: float = 1.0  # std of M's entries
+    decoder_scale: float | None = None  # std of D's entries (the paper's N(0,1) scaled, see common/snn.py)
+    error_threshold: float | None = None  # |e| above which eq. 3 updates the slow weights
+    dendrite_scale: float = 1.0  # std of M's entries (hold) / of the dendrites' read-out of the rates (predict)
     theta_scale: float = 1.0  # std of the dendritic offsets theta
+    mode: str = "hold"
+    learn_gain: float = LEARN_GAIN  # predict mode: the normalised rate of eq. 3 (common/snn.py)
+    learn_decay: float = LEARN_DECAY  # predict mode: the slow weights' decay per eq.-3 update
+
+
+def derived_decoder_scale(control: Control, dt: float, neurons: int) -> float:
+    """The decoder scale sigma (D ~ sigma N(0, 1)) from the envelope, the law's gains and N: the
+    coarsest of two slew requirements, so the network can follow whatever the law can do.
+
+    With D_i ~ sigma N(0, I), the neurons whose D_i points along the error (about half) each move
+    u_hat by sigma z^+ along it, so one step of all of them (each fires at most once a step) moves
+    it by N sigma E[z^+] = N sigma / sqrt(2 pi). Required:
+
+    - a swing across the whole envelope, u_max, within `SLEW_TIME_S` (one reference period of the
+      paper's schedule): sigma >= sqrt(2 pi) u_max dt / (N SLEW_TIME_S);
+    - `JERK_MARGIN` times the law's fastest continuous change inside the envelope, its jerk bound
+      |du/dt| <= max Kv u_max + max Kp v_max (eq. 7 with the velocity term, |u| <= u_max,
+      |v| <= v_max), per step: sigma >= sqrt(2 pi) JERK_MARGIN dt (Kv u_max + Kp v_max) / N.
+
+    The spike count of a signal is ~ its total variation / (sigma / sqrt(2 pi)), so utilization is
+    ~ the signal's mean |du| per step relative to that slew: the same for every N, dt and u_max at
+    the same relative activity. Finer than this, the refractory network lags the law's fast
+    changes and spends more spikes on them (measured, README); coarser, its quantisation floor
+    ~ sqrt(3) sigma / 2 grows.
+    """
+    swing = control.u_max / SLEW_TIME_S
+    jerk = JERK_MARGIN * (max(control.kv) * control.u_max + max(control.kp) * control.v_max)
+    return math.sqrt(2.0 * math.pi) * dt * max(swing, jerk) / neurons
+
+
+def derived_error_threshold(decoder_scale: float, n_out: int = 3) -> float:
+    """eq. 3's gate: the rms |D_i| = sqrt(n_out) sigma, twice the greedy loop's residual bound
+    |D_i| / 2 (an error below it is the spike code's quantisation, nothing to learn from)."""
+    return math.sqrt(n_out) * decoder_scale
 
 
 @dataclass(frozen=True)
 class Schedule:
     """When the cloud sends a reference: ``paper`` = every step for ``continuous_steps``, then every
     ``period`` steps; ``periodic`` = every ``period`` steps; ``event`` = send-on-delta with
-    ``threshold`` and a heartbeat every ``max_silence`` steps."""
+    ``threshold`` and a heartbeat every ``max_silence`` steps; ``predict`` = send-on-prediction-
+    error: as ``event``, against what the edge's network outputs (the cloud mirrors it)."""
 
     kind: str = "paper"
     continuous_steps: int = 50
@@ -331,6 +390,12 @@ def to_dict(scenario: Scenario) -> dict[str, Any]:
         out["start"].pop("positions")
     if math.isinf(scenario.flock.start_s):
         out["flock"]["start_s"] = "never"
+    # derived SNN scales stay derived: left out, they follow the (maybe overridden) envelope on load
+    snn = scenario.snn
+    if snn.error_threshold == derived_error_threshold(snn.decoder_scale):
+        del out["snn"]["error_threshold"]
+    if snn.decoder_scale == derived_decoder_scale(scenario.control, scenario.dt, snn.neurons):
+        del out["snn"]["decoder_scale"]
     return _lists(out)
 
 
@@ -541,14 +606,21 @@ def _build(r: _Reader) -> Scenario:
             "and r_s: lower v_max, raise u_max or widen r_d - r_s")
 
     rn = r.sub("snn", required=True)
+    neurons = rn.integer("neurons", ge=3, le=100_000)
+    decoder_scale = (rn.number("decoder_scale", gt=0) if rn.has("decoder_scale")
+                     else derived_decoder_scale(control, dt, neurons))
+    error_threshold = (rn.number("error_threshold", ge=0) if rn.has("error_threshold")
+                       else derived_error_threshold(decoder_scale))
     snn = SNN(
-        neurons=rn.integer("neurons", ge=3, le=100_000), dendrites=rn.integer("dendrites", ge=1, le=100_000),
+        neurons=neurons, dendrites=rn.integer("dendrites", ge=1, le=100_000),
         mu=rn.number("mu", ge=0), lam=rn.number("lam", ge=0), nu=rn.number("nu", ge=0),
         k=rn.number("k", gt=0), eta=rn.number("eta", ge=0),
-        decoder_scale=rn.number("decoder_scale", 0.01, gt=0),
-        error_threshold=rn.number("error_threshold", 0.05, ge=0),
+        decoder_scale=decoder_scale, error_threshold=error_threshold,
         dendrite_scale=rn.number("dendrite_scale", 1.0, ge=0),
         theta_scale=rn.number("theta_scale", 1.0, ge=0),
+        mode=rn.string("mode", DEFAULT_SNN_MODE, choices=SNN_MODES),
+        learn_gain=rn.number("learn_gain", LEARN_GAIN, ge=0, le=2),
+        learn_decay=rn.number("learn_decay", LEARN_DECAY, ge=0, le=1),
     )
     rn.done()
 
@@ -577,7 +649,7 @@ def _build(r: _Reader) -> Scenario:
 
     rsch = r.sub("schedule")
     schedule = Schedule(
-        kind=rsch.string("kind", "paper", choices=("paper", "periodic", "event")),
+        kind=rsch.string("kind", "paper", choices=("paper", "periodic", "event", "predict")),
         continuous_steps=rsch.integer("continuous_steps", 50, ge=0),
         period=rsch.integer("period", 5, ge=1),
         threshold=rsch.number("threshold", 0.05, ge=0),
