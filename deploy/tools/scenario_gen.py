@@ -71,7 +71,7 @@ PAD_CLEARANCE_M = 0.2  # an obstacle's surface keeps at least this far from ever
 MIN_FREE_FRACTION = 0.6  # the obstacles leave at least this much of Q at r_o from every surface
 ARRIVAL_TOLERANCE_M = 0.05  # `arrival_time_s`: within this of the target on every axis
 TAKEOFF_WAVE_S = 2.0  # `arrival_time_s`: allowance per extra take-off wave (cloud_service/takeoff.py)
-ARRIVAL_MARGIN = 1.3  # a run that must arrive lasts this many times its arrival estimate
+ARRIVAL_MARGIN = 1.5  # a run that must arrive lasts this many times its arrival estimate
 ATTEMPTS = 20
 NO_CEILING_TOP_M = 3.0  # without a ceiling, floating obstacles and airborne pads stay this far above Q
 
