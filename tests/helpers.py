@@ -6,6 +6,8 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from hypothesis import strategies as st
@@ -23,6 +25,19 @@ def start_router(*args: str) -> subprocess.Popen:
         stop_process(proc)
         raise AssertionError(f"the router did not start: {line}{proc.stdout.read()}")
     return proc
+
+
+@contextmanager
+def loopback_router(grace_s: float = 5.0) -> Iterator[str]:
+    """A router process listening on a free loopback port; yields its endpoint, stops it after."""
+    from common.transport import free_loopback_port
+
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    proc = start_router("--listen", endpoint)
+    try:
+        yield endpoint
+    finally:
+        stop_process(proc, grace_s=grace_s)
 
 
 def stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:

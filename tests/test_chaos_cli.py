@@ -14,7 +14,7 @@ from chaos.experiment import load_experiment
 from chaos.link import ChaosTransport
 from chaos.matrix import axis_unit, matrix_markdown, matrix_row, write_matrix
 from common import protocol as P
-from common.transport import ZenohTransport, free_loopback_port
+from common.transport import ZenohTransport
 from deploy.cli.chaos import check_against_fleet
 from deploy.cli.main import app
 from tests import helpers
@@ -69,12 +69,8 @@ def test_matrix_files(tmp_path: Path) -> None:
 @pytest.fixture
 def zenoh_router():
     """A router as its own process (``python -m deploy.launcher.router``), stopped with SIGTERM."""
-    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    proc = helpers.start_router("--listen", endpoint)
-    try:
+    with helpers.loopback_router(grace_s=10) as endpoint:
         yield endpoint
-    finally:
-        helpers.stop_process(proc, grace_s=10)
 
 
 def test_runtime_commands_are_checked_against_the_live_fleet() -> None:

@@ -12,7 +12,6 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from common.scenario import load_builtin
-from common.transport import free_loopback_port
 from deploy.cli.main import app
 from deploy.launcher.fleet import run_fleet
 from deploy.outputs import report as R
@@ -28,10 +27,8 @@ runner = CliRunner()
 
 @pytest.fixture
 def router():
-    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    proc = helpers.start_router("--listen", endpoint)
-    yield endpoint
-    helpers.stop_process(proc)
+    with helpers.loopback_router() as endpoint:
+        yield endpoint
 
 
 def test_runtime_faults_reach_report_markdown_timeline_and_mcap(router, tmp_path):

@@ -34,7 +34,7 @@ from common import auth, harness
 from common import protocol as P
 from common.clock import batch_plan
 from common.scenario import load_builtin
-from common.transport import ZenohTransport, free_loopback_port
+from common.transport import ZenohTransport
 from deploy.launcher.fleet import TICK_WINDOW, run_fleet
 from deploy.launcher.sim import run_sim
 from tests import helpers
@@ -54,10 +54,8 @@ def _watchdog():
 
 @pytest.fixture
 def router():
-    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    proc = helpers.start_router("--listen", endpoint)
-    yield endpoint
-    helpers.stop_process(proc)
+    with helpers.loopback_router() as endpoint:
+        yield endpoint
 
 
 def _with(payload: bytes, **fields) -> bytes:
